@@ -1,0 +1,185 @@
+"""The Arrow schema of one stored annotation row.
+
+One row = one frame annotated by one *annotation set* (model, strategy prompt, command prompt,
+command mode, text encoder). :data:`COLUMNS` is the single definition of every column: its Arrow
+type, whether it may be null, and what it means. The README's column table is checked against it.
+
+Types are chosen for readers: repeated strings are dictionary-encoded, one-hots are int8
+fixed-size lists, embeddings are float32 fixed-size lists (Parquet stores them as plain lists;
+the store's DuckDB view casts them back to ``FLOAT[D]``).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+import pyarrow as pa
+
+from schemas.commands import CATEGORIES, OPTIONS, ONEHOT_SIZE, PROB_SIZE
+
+#: Bump when a column is added, removed or changes meaning. Readers refuse newer versions.
+SCHEMA_VERSION = 1
+
+META_SCHEMA_VERSION = b"realad.schema_version"
+META_EMBEDDING_DIM = b"realad.embedding_dim"
+META_ENCODER_ID = b"realad.encoder_id"
+
+_DICT = pa.dictionary(pa.int32(), pa.string())
+_SMALL_DICT = pa.dictionary(pa.int8(), pa.string())
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    type: Callable[[int], pa.DataType]  # embedding_dim -> type
+    nullable: bool
+    doc: str
+
+
+def _t(t: pa.DataType) -> Callable[[int], pa.DataType]:
+    return lambda dim: t
+
+
+COLUMNS: tuple[Column, ...] = (
+    # identity of the frame
+    Column("key", _t(pa.string()), False,
+           "Frame key the planner joins on: nuScenes sample token, Bench2Drive `v1/<clip>_<frame>`, or the source's own key."),
+    Column("source", _t(_DICT), False, "Dataset source that produced the frame (`nuscenes`, `bench2drive`, `folder`, `manifest`)."),
+    Column("image_path", _t(pa.string()), False, "Absolute path of the front-camera image that was annotated."),
+    Column("meta", _t(pa.string()), True, "JSON object of what else the source knows about the frame (scene, timestamp, clip, ...)."),
+    # identity of the annotation set
+    Column("annotation_set", _t(_DICT), False,
+           "Id of the annotation set: hash of model_id, both prompt sha256s, command_mode and encoder_id. One row per (key, annotation_set) on read."),
+    Column("model_id", _t(_DICT), False, "The VLM: local path or hub id as given by the user."),
+    Column("backend", _t(_DICT), False, "Backend that ran the VLM (`hf`, `minicpm-v2.5`, `qwen-vl-chat`, ...)."),
+    Column("command_mode", _t(_SMALL_DICT), False, "`free` (one-hot prompt), `constrained` (decoding restricted to valid answers) or `probs` (probability prompt)."),
+    Column("strategy_prompt_id", _t(_DICT), False, "Id of the strategy prompt (e.g. `paper_strategy`)."),
+    Column("strategy_prompt_sha256", _t(_DICT), False, "sha256 of the exact strategy prompt text."),
+    Column("command_prompt_id", _t(_DICT), False, "Id of the command prompt (e.g. `paper_command`)."),
+    Column("command_prompt_sha256", _t(_DICT), False, "sha256 of the exact command prompt text."),
+    Column("encoder_id", _t(_DICT), False, "Text encoder that embedded the strategy (e.g. `sentence-transformers/all-MiniLM-L6-v2`)."),
+    # strategy
+    Column("strategy_text", _t(pa.string()), True, "Cleaned strategy text of the accepted (or last) answer; null when no answer was produced."),
+    Column("strategy_valid", _t(pa.bool_()), False, "Whether the strategy answer passed `annotate.parse.parse_strategy`."),
+    Column("strategy_error", _t(pa.string()), True, "Why the last strategy answer was invalid; null when valid."),
+    Column("strategy_embedding", lambda dim: pa.list_(pa.float32(), dim), True,
+           "Text-encoder embedding of `strategy_text` (float32[D], L2-normalised); null when the strategy is invalid."),
+    # commands
+    *(Column(cat, _t(_SMALL_DICT), True, f"Chosen {cat} command, one of {', '.join(OPTIONS[cat])}; null when invalid.")
+      for cat in CATEGORIES),
+    Column("command_valid", _t(pa.bool_()), False, "Whether the command answer passed validation (`parse_command`, or `parse_command_probs` in probs mode)."),
+    Column("command_error", _t(pa.string()), True, "Why the last command answer was invalid; null when valid."),
+    Column("command_onehot", _t(pa.list_(pa.int8(), ONEHOT_SIZE)), True,
+           "int8[12] one-hot in `schemas.ONEHOT_SLOTS` order (direction, lane, speed, emergency); argmax in probs mode (STOP maps to no slot: see docs); null when invalid."),
+    Column("command_probs", _t(pa.list_(pa.float32(), PROB_SIZE)), True,
+           "float32[13] probabilities in `schemas.PROB_SLOTS` order (speed has STOP); probs mode only."),
+    # attempts and raw answers: nothing is lost
+    Column("strategy_attempts", _t(pa.int16()), False, "Strategy answers generated for this frame (1 = valid first try)."),
+    Column("command_attempts", _t(pa.int16()), False, "Command answers generated for this frame."),
+    Column("strategy_raw", _t(pa.list_(pa.string())), False, "Every raw strategy answer, one per attempt, in order."),
+    Column("command_raw", _t(pa.list_(pa.string())), False, "Every raw command answer, one per attempt, in order."),
+    Column("strategy_seeds", _t(pa.list_(pa.int64())), False, "Seed of each strategy attempt; null entry = greedy decoding."),
+    Column("command_seeds", _t(pa.list_(pa.int64())), False, "Seed of each command attempt; null entry = greedy decoding."),
+    # bookkeeping
+    Column("error", _t(pa.string()), True, "Data or runtime error for the frame (unreadable image, missing file, backend failure); null when none."),
+    Column("run_id", _t(_DICT), False, "Id of the `realad annotate` run that wrote the row."),
+    Column("created_at", _t(pa.timestamp("us", tz="UTC")), False, "When the row was produced (UTC)."),
+)
+
+COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
+
+
+def annotation_schema(embedding_dim: int, encoder_id: str | None = None) -> pa.Schema:
+    """The Arrow schema of an annotation row for embeddings of size ``embedding_dim``."""
+    if not isinstance(embedding_dim, (int, np.integer)) or embedding_dim <= 0:
+        raise ValueError(f"embedding_dim must be a positive int, got {embedding_dim!r}")
+    meta = {META_SCHEMA_VERSION: str(SCHEMA_VERSION).encode(), META_EMBEDDING_DIM: str(int(embedding_dim)).encode()}
+    if encoder_id is not None:
+        meta[META_ENCODER_ID] = encoder_id.encode()
+    return pa.schema([pa.field(c.name, c.type(int(embedding_dim)), nullable=c.nullable) for c in COLUMNS], metadata=meta)
+
+
+def schema_embedding_dim(schema: pa.Schema) -> int:
+    """Embedding size recorded in a schema (metadata first, then the column's list size)."""
+    md = schema.metadata or {}
+    if META_EMBEDDING_DIM in md:
+        return int(md[META_EMBEDDING_DIM])
+    t = schema.field("strategy_embedding").type
+    if pa.types.is_fixed_size_list(t):
+        return t.list_size
+    raise ValueError("schema records no embedding size")
+
+
+def annotation_set_id(*, model_id: str, strategy_prompt_sha256: str, command_prompt_sha256: str,
+                      command_mode: str, encoder_id: str) -> str:
+    """Stable id of an annotation set; rows of one set are interchangeable answers for a key."""
+    blob = json.dumps([model_id, strategy_prompt_sha256, command_prompt_sha256, command_mode, encoder_id])
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+_DEFAULTS: dict[str, Any] = {
+    "meta": None, "strategy_text": None, "strategy_error": None, "strategy_embedding": None,
+    "direction": None, "lane": None, "speed": None, "emergency": None,
+    "command_error": None, "command_onehot": None, "command_probs": None, "error": None,
+    "strategy_attempts": 0, "command_attempts": 0,
+    "strategy_raw": [], "command_raw": [], "strategy_seeds": [], "command_seeds": [],
+    "strategy_valid": False, "command_valid": False,
+}
+
+
+def _fixed_list(values: list, dim: int, dtype, name: str) -> pa.Array:
+    """Build a fixed-size list array from rows of vectors (or None), checking each row's size."""
+    n = len(values)
+    mask = np.array([v is None for v in values], dtype=bool)
+    flat = np.zeros((n, dim), dtype=dtype)
+    for i, v in enumerate(values):
+        if v is None:
+            continue
+        arr = np.asarray(v, dtype=dtype).reshape(-1)
+        if arr.shape[0] != dim:
+            raise ValueError(f"column {name!r}, row {i}: expected {dim} values, got {arr.shape[0]}")
+        flat[i] = arr
+    child = pa.array(flat.reshape(-1), type=pa.from_numpy_dtype(np.dtype(dtype)))
+    return pa.FixedSizeListArray.from_arrays(child, dim, mask=pa.array(mask) if mask.any() else None)
+
+
+def rows_to_table(rows: Iterable[Mapping[str, Any]], embedding_dim: int, encoder_id: str | None = None) -> pa.Table:
+    """Build a table of the annotation schema from row dicts.
+
+    Optional columns may be omitted (they default to null / empty / 0). Unknown keys, missing
+    required keys and vectors of the wrong size raise ``ValueError`` naming the column and row.
+    """
+    rows = list(rows)
+    schema = annotation_schema(embedding_dim, encoder_id)
+    known = set(COLUMN_NAMES)
+    for i, r in enumerate(rows):
+        extra = set(r) - known
+        if extra:
+            raise ValueError(f"row {i}: unknown column(s) {sorted(extra)}")
+    arrays = []
+    now = _dt.datetime.now(_dt.timezone.utc)
+    for field in schema:
+        name = field.name
+        if name == "created_at":
+            vals = [r.get(name) or now for r in rows]
+        elif name in _DEFAULTS:
+            d = _DEFAULTS[name]
+            vals = [r.get(name, d if not isinstance(d, list) else []) for r in rows]
+        else:
+            missing = [i for i, r in enumerate(rows) if r.get(name) is None]
+            if missing:
+                raise ValueError(f"column {name!r} is required; missing in row(s) {missing[:5]}")
+            vals = [r[name] for r in rows]
+        t = field.type
+        if pa.types.is_fixed_size_list(t):
+            arrays.append(_fixed_list(vals, t.list_size, t.value_type.to_pandas_dtype(), name))
+        else:
+            try:
+                arrays.append(pa.array(vals, type=t))
+            except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError) as exc:
+                raise ValueError(f"column {name!r}: {exc}") from exc
+    return pa.Table.from_arrays(arrays, schema=schema)

@@ -1,0 +1,1 @@
+"""Feature store of annotations: atomic Parquet shards, DuckDB reader, dataloader, memory buffer."""
