@@ -1,0 +1,74 @@
+"""Crash-safe file replacement: a reader sees the old file or the whole new one, never a part.
+
+Writes go to a temporary name in the destination folder (``.tmp-<uuid>-<name>.partial``) that no
+reader pattern matches: it starts with a dot and does not end in ``.parquet`` or ``.json`` (DuckDB's
+``*.parquet`` globs pick up dot-files, see FACTS.md). The data is flushed and fsynced, then
+``os.replace`` swaps it in (atomic on POSIX within one filesystem) and the folder is fsynced so the
+rename itself survives a power cut. A writer killed at any moment leaves at most a stray temp file.
+"""
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+from typing import Any, Callable, BinaryIO
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+#: Prefix of every temporary file; readers and ``compact`` recognise (and may clean) these.
+TEMP_PREFIX = ".tmp-"
+TEMP_SUFFIX = ".partial"
+
+
+def temp_path_for(path: Path) -> Path:
+    """A fresh temporary path next to ``path`` that matches no ``*.parquet`` / ``*.json`` pattern."""
+    return path.with_name(f"{TEMP_PREFIX}{uuid.uuid4().hex}-{path.name}{TEMP_SUFFIX}")
+
+
+def fsync_dir(folder: Path) -> None:
+    """fsync a directory so a rename inside it is durable (no-op where the OS cannot open folders)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None]) -> Path:
+    """Call ``fill(file)`` on a temp file next to ``path``, fsync it, then rename it onto ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path_for(path)
+    try:
+        with open(tmp, "xb") as fh:
+            fill(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        raise
+    fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Replace ``path`` with ``data`` atomically and durably; returns the path."""
+    return _atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_parquet(table: pa.Table, path: str | os.PathLike, **parquet_opts: Any) -> Path:
+    """Write ``table`` as a Parquet file at ``path`` atomically; ``parquet_opts`` go to ``pq.write_table``.
+
+    The schema's metadata is kept (``pq.write_table`` stores it in the footer).
+    """
+    return _atomic_write(path, lambda fh: pq.write_table(table, fh, **parquet_opts))
