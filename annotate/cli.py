@@ -40,6 +40,71 @@ def prompts_cmd(
         raise typer.Exit(2)
 
 
+@app.command("annotate")
+def annotate_cmd(
+    root: str = typer.Argument(..., help="Dataset root (nuScenes root, Bench2Drive root, image folder, or manifest file)."),
+    source: str = typer.Option("folder", "--source", "-s", help="nuscenes | bench2drive | folder | manifest."),
+    model: str = typer.Option(..., "--model", "-m", help="Local model folder, cached hub id, or 'demo' (the bundled demo model)."),
+    store_dir: str = typer.Option(..., "--store", help="Store folder (created if absent)."),
+    backend: str = typer.Option("hf", "--backend", "-b", help="hf | minicpm-v2.5 | qwen-vl-chat."),
+    command_mode: str = typer.Option("free", "--command-mode", help="free (paper's one-hot prompt) | constrained | probs."),
+    strategy_prompt: str = typer.Option(prompt_registry.STRATEGY, "--strategy-prompt", help="Prompt id or .txt path."),
+    command_prompt: Optional[str] = typer.Option(None, "--command-prompt", help="Prompt id or .txt path (default: the paper's prompt for the mode)."),
+    prompt_dir: Optional[List[str]] = typer.Option(None, "--prompt-dir", help="Extra folder of NAME.txt prompts."),
+    encoder: str = typer.Option("default", "--encoder", help="'default' (all-MiniLM-L6-v2, bundled) or a local encoder folder."),
+    max_attempts: int = typer.Option(5, "--max-attempts", help="Answers per prompt and frame at most (1 = no regeneration)."),
+    seed: int = typer.Option(0, "--seed", help="Run seed; regeneration seeds derive from (seed, key, prompt, attempt)."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Frames per generation batch."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Annotate at most this many pending frames."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="i/N: annotate only this machine's deterministic share of the keys."),
+    frames_per_shard: int = typer.Option(256, "--frames-per-shard", help="Frames per committed store shard."),
+    no_resume: bool = typer.Option(False, "--no-resume", help="Annotate frames again even if the store has them (newest wins)."),
+    retry_errors: bool = typer.Option(False, "--retry-errors", help="Annotate again the stored frames that had a data error."),
+    version: Optional[str] = typer.Option(None, "--version", help="nuScenes version (v1.0-mini, v1.0-trainval, ...)."),
+    split: Optional[str] = typer.Option(None, "--split", help="nuScenes scene split: comma-separated scene names or a file of them."),
+    device: str = typer.Option("auto", "--device", help="cpu | cuda | cuda:N | auto."),
+    dtype: str = typer.Option("auto", "--dtype", help="auto | float32 | bfloat16 | float16."),
+    attn_implementation: Optional[str] = typer.Option(None, "--attn-implementation", help="e.g. sdpa, flash_attention_2, eager."),
+    max_pixels: Optional[int] = typer.Option(None, "--max-pixels", help="Pixel budget per image for the processor."),
+    max_new_tokens: int = typer.Option(256, "--max-new-tokens", help="Tokens per answer at most."),
+    temperature: float = typer.Option(0.7, "--temperature", help="Sampling temperature of regenerations."),
+    top_p: float = typer.Option(0.9, "--top-p", help="Nucleus sampling of regenerations."),
+    image_workers: int = typer.Option(4, "--image-workers", help="Threads decoding images ahead of the model."),
+    trust_remote_code: bool = typer.Option(False, "--trust-remote-code", help="Allow the model's own hub code to run (minicpm-v2.5, qwen-vl-chat)."),
+    strict: bool = typer.Option(False, "--strict", help="Exit 1 if any frame stayed invalid or had a data error."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    json_summary: bool = typer.Option(False, "--json", help="Print the closing summary as JSON."),
+) -> None:
+    """Annotate the front frames of a dataset with driving strategies and commands, into a store."""
+    from dataclasses import asdict
+
+    from annotate.engine import AnnotateConfig, AnnotateError, parse_shard, run_annotate
+
+    try:
+        source_options = {k: v for k, v in {"version": version, "split": split}.items() if v is not None}
+        backend_options = {"device": device, "dtype": dtype, "attn_implementation": attn_implementation,
+                           "max_pixels": max_pixels, "max_new_tokens": max_new_tokens,
+                           "temperature": temperature, "top_p": top_p}
+        cfg = AnnotateConfig(
+            root=root, store=store_dir, model=model, source=source, backend=backend, command_mode=command_mode,
+            strategy_prompt=strategy_prompt, command_prompt=command_prompt, prompt_dirs=tuple(prompt_dir or ()),
+            encoder=encoder, max_attempts=max_attempts, seed=seed, batch_size=batch_size, limit=limit,
+            shard=parse_shard(shard) if shard else None, frames_per_shard=frames_per_shard, resume=not no_resume,
+            retry_errors=retry_errors, source_options=source_options, backend_options=backend_options,
+            image_workers=image_workers, strict=strict, progress=not quiet, trust_remote_code=trust_remote_code,
+        )
+        summary = run_annotate(cfg)
+    except (AnnotateError, ValueError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    if json_summary:
+        typer.echo(json.dumps(asdict(summary), default=str))
+    else:
+        typer.echo(summary.to_text())
+    if strict and not summary.ok:
+        raise typer.Exit(1)
+
+
 def _register_all() -> None:
     from store.cli import register as register_store
 
