@@ -1,0 +1,71 @@
+"""What every dataset source yields (:class:`Frame`) and the contract a source honours (:class:`Source`).
+
+A source turns a dataset on disk into an ordered stream of front-camera frames, each with the key the
+planner dataloaders join on (nuScenes sample token, Bench2DriveZoo ``"v1/<clip>_<idx>"``, ...).
+Problems that do not stop the listing (a frame without an image, a missing file) are collected as
+``"path: reason"`` lines in :attr:`Source.problems` instead of aborting a run over millions of frames.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Dict, Iterator, List
+
+
+class SourceError(Exception):
+    """The dataset cannot be listed at all (bad root, unknown source or option, corrupt table, ...)."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One front-camera frame to annotate.
+
+    key: the join key planners use to look the annotation up (see FACTS.md).
+    image_path: absolute path of the image (it may be missing on disk; the engine reports that per frame).
+    source: name of the source that produced the frame (``"nuscenes"``, ``"bench2drive"``, ...).
+    meta: small JSON-serialisable facts about the frame (scene, timestamp, clip, ...).
+    """
+
+    key: str
+    image_path: str
+    source: str
+    meta: Dict[str, Any] = field(default_factory=dict)
+
+
+class Source:
+    """A dataset listing. Subclasses set :attr:`name` and implement :meth:`_iter_frames`.
+
+    ``frames()`` is deterministic: the same data on disk always gives the same frames in the same order.
+    ``problems`` is reset at the start of each ``frames()`` pass and filled while it runs.
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(os.path.abspath(root))
+        self.problems: List[str] = []
+
+    def frames(self) -> Iterator[Frame]:
+        """Yield the frames in a deterministic order, collecting non-fatal problems on the way."""
+        self.problems = []
+        yield from self._iter_frames()
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        raise NotImplementedError
+
+    def _require_dir(self, what: str) -> None:
+        """SourceError unless the root is a folder (``what`` names the expected content)."""
+        if not self.root.is_dir():
+            raise SourceError(f"{self.root}: not a folder (expected {what})")
+
+    def _problem(self, path: str | os.PathLike, reason: str) -> None:
+        """Record a non-fatal problem as ``"path: reason"``."""
+        self.problems.append(f"{path}: {reason}")
+
+    def _frame(self, key: str, image_path: str | os.PathLike, meta: Dict[str, Any]) -> Frame:
+        """Build a frame; an image that is not on disk is still yielded but noted in ``problems``."""
+        path = os.path.abspath(image_path)
+        if not os.path.isfile(path):
+            self._problem(path, f"image file missing (frame {key!r})")
+        return Frame(key=key, image_path=path, source=self.name, meta=meta)

@@ -1,0 +1,111 @@
+"""``bench2drive`` source: the front camera of every Bench2Drive clip, keyed as Bench2DriveZoo names samples.
+
+Layout (FACTS.md): ``ROOT/v1/<clip>/anno/00017.json.gz`` with ``ROOT/v1/<clip>/camera/rgb_front/00017.jpg``.
+A clip is any folder that holds ``anno/``, directly under the root or one level below it (``ROOT/v1/``).
+The key is ``"<clip folder relative to root>_<int(stem)>"``; pointing the source at the data root that
+holds ``v1/`` gives ``"v1/Accident_Town03_Route101_Weather23_17"``, exactly Bench2DriveZoo's sample token.
+"""
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any, Dict, Iterator, List
+
+from annotate.sources.base import Frame, Source, SourceError
+
+ANNO_NAME = re.compile(r"^(\d+)\.json\.gz$")
+IMAGE_SUFFIXES = (".jpg", ".png")
+FRONT_CAMERA = Path("camera") / "rgb_front"
+# Fields copied from the gzip JSON into meta with read_anno=True (speed and theta may be None).
+ANNO_FIELDS = ("x", "y", "theta", "speed", "throttle", "steer", "brake", "command_near", "command_far",
+               "should_brake")
+
+
+class Bench2DriveSource(Source):
+    """One frame per ``anno/NNNNN.json.gz`` that has ``camera/rgb_front/NNNNN.jpg`` (or ``.png``).
+
+    Frames without an image are noted in ``problems`` and not yielded. Listing reads directories only;
+    with ``read_anno=True`` each frame's gzip JSON is also decoded and :data:`ANNO_FIELDS` go to meta
+    (a frame whose anno cannot be read is still yielded, without those fields, and noted in problems).
+    Order: clips sorted by relative path, frames by index.
+    """
+
+    name = "bench2drive"
+
+    def __init__(self, root: str | os.PathLike, *, read_anno: bool = False) -> None:
+        super().__init__(root)
+        self.read_anno = read_anno
+        self._require_dir("a Bench2Drive data root holding v1/<clip>/ or <clip>/ folders")
+        if (self.root / "anno").is_dir():
+            raise SourceError(f"{self.root} is a single clip; pass the folder that holds the clips "
+                              f"(keys are named relative to it, e.g. 'v1/<clip>_17')")
+        self.clips = self._find_clips()
+        if not self.clips:
+            raise SourceError(f"{self.root}: no Bench2Drive clip found (a clip is a folder with anno/, "
+                              f"looked in ROOT/<clip>/ and ROOT/*/<clip>/)")
+
+    def _find_clips(self) -> List[str]:
+        """Relative paths (``/``-separated) of the clip folders under the root, sorted."""
+        clips = []
+        for child in _subdirs(self.root):
+            if (child / "anno").is_dir():
+                clips.append(child.name)
+                continue
+            for grandchild in _subdirs(child):
+                if (grandchild / "anno").is_dir():
+                    clips.append(f"{child.name}/{grandchild.name}")
+        return sorted(clips)
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        for clip in self.clips:
+            yield from self._clip_frames(clip)
+
+    def _clip_frames(self, clip: str) -> Iterator[Frame]:
+        clip_dir = self.root / clip
+        indexed = []
+        with os.scandir(clip_dir / "anno") as entries:
+            for entry in entries:
+                match = ANNO_NAME.match(entry.name)
+                if match:
+                    indexed.append((int(match.group(1)), entry.name))
+        indexed.sort()
+        camera_dir = clip_dir / FRONT_CAMERA
+        if not camera_dir.is_dir():
+            if indexed:
+                self._problem(camera_dir, f"folder missing; {len(indexed)} frames of clip {clip} skipped")
+            return
+        images = set(os.listdir(camera_dir))
+        for frame_idx, anno_name in indexed:
+            stem = anno_name[: -len(".json.gz")]
+            image = next((stem + s for s in IMAGE_SUFFIXES if stem + s in images), None)
+            anno_path = clip_dir / "anno" / anno_name
+            if image is None:
+                self._problem(anno_path, f"no {FRONT_CAMERA.as_posix()}/{stem}.jpg or .png; frame skipped")
+                continue
+            meta: Dict[str, Any] = {"clip": clip, "frame_idx": frame_idx}
+            if self.read_anno:
+                meta.update(self._read_anno(anno_path))
+            yield Frame(key=f"{clip}_{frame_idx}", image_path=str(camera_dir / image), source=self.name, meta=meta)
+
+    def _read_anno(self, path: Path) -> Dict[str, Any]:
+        """The :data:`ANNO_FIELDS` of one gzip JSON anno; empty (and a problem noted) when unreadable."""
+        try:
+            with gzip.open(path, "rt", encoding="utf-8") as f:
+                anno = json.load(f)
+        except (OSError, EOFError, ValueError) as exc:
+            self._problem(path, f"anno unreadable ({exc.__class__.__name__}: {exc}); frame kept without anno fields")
+            return {}
+        if not isinstance(anno, dict):
+            self._problem(path, "anno is not a JSON object; frame kept without anno fields")
+            return {}
+        return {name: anno.get(name) for name in ANNO_FIELDS}
+
+
+def _subdirs(path: Path) -> List[Path]:
+    """Sub-folders of ``path`` (not hidden), sorted by name."""
+    with os.scandir(path) as entries:
+        return sorted((Path(e.path) for e in entries if e.is_dir() and not e.name.startswith(".")),
+                      key=lambda p: p.name)

@@ -1,0 +1,98 @@
+"""``manifest`` source: an explicit list of frames in a CSV, JSON-lines or Parquet file.
+
+Required columns ``key`` and ``image_path``; a relative ``image_path`` is resolved against the folder of
+the manifest. Every other column goes to ``meta``. The whole manifest is read and checked when the source
+is opened, so a missing column or a duplicate key fails before any frame is annotated.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections import Counter
+from typing import Any, Dict, Iterator, List
+
+from annotate.sources.base import Frame, Source, SourceError
+
+REQUIRED = ("key", "image_path")
+FORMATS = {".csv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl", ".parquet": "parquet",
+           ".pq": "parquet"}
+
+
+class ManifestSource(Source):
+    """Frames listed in the manifest file ``root``, in file order (see the module docstring)."""
+
+    name = "manifest"
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        super().__init__(root)
+        if not self.root.is_file():
+            raise SourceError(f"{self.root}: manifest file not found")
+        fmt = FORMATS.get(self.root.suffix.lower())
+        if fmt is None:
+            raise SourceError(f"{self.root}: unknown manifest format {self.root.suffix!r}; "
+                              f"use one of {', '.join(sorted(FORMATS))}")
+        rows, columns = {"csv": _read_csv, "jsonl": _read_jsonl, "parquet": _read_parquet}[fmt](self.root)
+        missing = [c for c in REQUIRED if c not in columns]
+        if missing:
+            raise SourceError(f"{self.root}: manifest lacks column(s) {', '.join(missing)} "
+                              f"(has: {', '.join(columns) or 'none'})")
+        self.rows = [_check_row(self.root, number, row) for number, row in enumerate(rows, start=1)]
+        duplicates = [k for k, n in Counter(r["key"] for r in self.rows).items() if n > 1]
+        if duplicates:
+            shown = ", ".join(repr(k) for k in duplicates[:10])
+            more = f" and {len(duplicates) - 10} more" if len(duplicates) > 10 else ""
+            raise SourceError(f"{self.root}: duplicate keys {shown}{more}")
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        base = self.root.parent
+        for row in self.rows:
+            meta = {k: v for k, v in row.items() if k not in REQUIRED}
+            yield self._frame(row["key"], base / row["image_path"], meta)
+
+
+def _check_row(path: os.PathLike, number: int, row: Dict[str, Any]) -> Dict[str, Any]:
+    """A row whose key and image_path are non-empty strings (integer keys are accepted as their text)."""
+    for column in REQUIRED:
+        value = row.get(column)
+        if isinstance(value, int) and not isinstance(value, bool) and column == "key":
+            row[column] = value = str(value)
+        if not isinstance(value, str) or not value:
+            raise SourceError(f"{path}: row {number}: {column} must be a non-empty string, got {value!r}")
+    return row
+
+
+def _read_csv(path: os.PathLike) -> tuple[List[Dict[str, Any]], List[str]]:
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        return rows, list(reader.fieldnames or [])
+
+
+def _read_jsonl(path: os.PathLike) -> tuple[List[Dict[str, Any]], List[str]]:
+    rows: List[Dict[str, Any]] = []
+    columns: Dict[str, None] = {}
+    with open(path, encoding="utf-8") as f:
+        for line_no, line in enumerate(f, start=1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise SourceError(f"{path}: line {line_no}: not valid JSON ({exc.msg})") from None
+            if not isinstance(row, dict):
+                raise SourceError(f"{path}: line {line_no}: expected a JSON object, got {type(row).__name__}")
+            rows.append(row)
+            columns.update(dict.fromkeys(row))
+    # Columns are the union over rows; a row that lacks a required one is named by _check_row.
+    return rows, list(columns)
+
+
+def _read_parquet(path: os.PathLike) -> tuple[List[Dict[str, Any]], List[str]]:
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:  # pyarrow raises several types for a corrupt or non-Parquet file
+        raise SourceError(f"{path}: cannot read Parquet ({exc})") from None
+    return table.to_pylist(), table.column_names

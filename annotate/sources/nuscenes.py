@@ -1,0 +1,170 @@
+"""``nuscenes`` source: the CAM_FRONT key frame of every nuScenes sample, keyed by the sample token.
+
+Reads the v1.0 JSON tables directly (no devkit at run time; ``tests/test_nuscenes_devkit.py`` checks this
+reader against the official devkit). The front frame of a sample is the ``sample_data`` record with
+``is_key_frame`` true whose ``calibrated_sensor -> sensor.channel`` is ``CAM_FRONT``; walking
+``sample_data.next`` would step into sweeps, so samples are walked through ``sample.next`` instead.
+
+``sample_data.json`` of v1.0-trainval holds about 2.6M records: it is loaded once and reduced in a single
+pass to a ``sample_token -> record`` index of the CAM_FRONT key frames, then dropped.
+"""
+from __future__ import annotations
+
+import json
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence
+
+from annotate.sources.base import Frame, Source, SourceError
+
+CHANNEL = "CAM_FRONT"
+DEFAULT_VERSION = "v1.0-mini"
+SPLITS_FILE = Path(__file__).with_name("nuscenes_splits.json")
+
+
+@lru_cache(maxsize=1)
+def official_splits() -> Dict[str, List[str]]:
+    """The official scene splits (train, val, test, mini_train, mini_val, train_detect, train_track)."""
+    with open(SPLITS_FILE, encoding="utf-8") as f:
+        return json.load(f)["splits"]
+
+
+class NuScenesSource(Source):
+    """One frame per sample of ``ROOT/<version>/``, in scene-name order, samples in ``sample.next`` order.
+
+    Options:
+      version: table folder under the root (``v1.0-mini`` default, ``v1.0-trainval``, ``v1.0-test``, ...).
+      split: which scenes to list. One of the official split names (:func:`official_splits`: ``train``,
+        ``val``, ``test``, ``mini_train``, ``mini_val``, ``train_detect``, ``train_track``; the scenes of
+        that split present in the version), or the path of a text file with one scene name per line
+        (blank lines and ``#`` comments ignored), or a comma-separated list of scene names. Names in a
+        file or list that the version does not have are an error (likely a typo).
+    meta: scene_name, scene_token, timestamp (of the sample), sample_data_token, is_key_frame.
+    """
+
+    name = "nuscenes"
+
+    def __init__(self, root: str | os.PathLike, *, version: str = DEFAULT_VERSION,
+                 split: Optional[str] = None) -> None:
+        super().__init__(root)
+        self._require_dir("a nuScenes root holding v1.0-*/ tables and samples/")
+        self.version = version
+        self.table_dir = self.root / version
+        if not (self.table_dir / "sample.json").is_file():
+            found = find_versions(self.root)
+            raise SourceError(f"{self.table_dir}: no nuScenes tables for version {version!r}; versions found "
+                              f"under {self.root}: {', '.join(found) if found else 'none'}")
+        self.split = split
+
+    def _load(self, table: str, object_hook: Optional[Callable[[dict], Any]] = None) -> List[Any]:
+        """The records of one table; ``object_hook`` may replace records while parsing (see json.load)."""
+        path = self.table_dir / f"{table}.json"
+        try:
+            with open(path, encoding="utf-8") as f:
+                records = json.load(f, object_hook=object_hook)
+        except FileNotFoundError:
+            raise SourceError(f"{path}: table missing") from None
+        except json.JSONDecodeError as exc:
+            raise SourceError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(records, list):
+            raise SourceError(f"{path}: expected a JSON list of records")
+        return records
+
+    def _front_key_frames(self) -> Dict[str, Dict[str, Any]]:
+        """``sample_token -> sample_data`` record of its CAM_FRONT key frame, in one pass over the table."""
+        front_sensors = {s["token"] for s in self._load("sensor") if s.get("channel") == CHANNEL}
+        front_calibrations = {c["token"] for c in self._load("calibrated_sensor")
+                              if c.get("sensor_token") in front_sensors}
+
+        def front_key_frame_or_none(record: dict) -> Optional[dict]:
+            # Dropping other records while parsing keeps peak memory near the size of what is kept
+            # (about 1 record in 80 for v1.0-trainval) instead of the whole table.
+            keep = record.get("is_key_frame") and record.get("calibrated_sensor_token") in front_calibrations
+            return record if keep else None
+
+        index: Dict[str, Dict[str, Any]] = {}
+        for record in self._load("sample_data", front_key_frame_or_none):
+            if record is not None:
+                sample_token = record["sample_token"]
+                if sample_token in index:
+                    self._problem(self.table_dir / "sample_data.json",
+                                  f"sample {sample_token} has several {CHANNEL} key frames; using "
+                                  f"{index[sample_token]['token']}, ignoring {record['token']}")
+                    continue
+                index[sample_token] = record
+        return index
+
+    def _selected_scenes(self, scenes: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
+        """The scenes of the ``split`` option (all when None), sorted by name."""
+        scenes = sorted(scenes, key=lambda s: s["name"])
+        if self.split is None:
+            return scenes
+        names = {s["name"] for s in scenes}
+        if self.split in official_splits():
+            wanted = set(official_splits()[self.split])
+            chosen = [s for s in scenes if s["name"] in wanted]
+            if not chosen:
+                raise SourceError(f"split {self.split!r} selects none of the {len(scenes)} scenes of {self.version}"
+                                  f" under {self.root} (mini versions use mini_train / mini_val)")
+            return chosen
+        wanted_list = _split_names(self.split)
+        unknown = [n for n in wanted_list if n not in names]
+        if unknown:
+            shown = ", ".join(unknown[:10]) + (f" and {len(unknown) - 10} more" if len(unknown) > 10 else "")
+            raise SourceError(f"split {self.split!r}: scene(s) not in {self.version} under {self.root}: {shown}")
+        wanted = set(wanted_list)
+        return [s for s in scenes if s["name"] in wanted]
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        scenes = self._selected_scenes(self._load("scene"))
+        samples = {s["token"]: s for s in self._load("sample")}
+        front = self._front_key_frames()
+        sample_table = self.table_dir / "sample.json"
+        for scene in scenes:
+            token = scene.get("first_sample_token")
+            visited = set()
+            while token:
+                if token in visited:
+                    self._problem(sample_table, f"scene {scene['name']}: sample.next loops back to {token}; stopped")
+                    break
+                visited.add(token)
+                sample = samples.get(token)
+                if sample is None:
+                    self._problem(sample_table, f"scene {scene['name']}: sample {token} not in the table; "
+                                                f"rest of the scene skipped")
+                    break
+                record = front.get(token)
+                if record is None:
+                    self._problem(sample_table, f"sample {token} (scene {scene['name']}) has no {CHANNEL} key "
+                                                f"frame; skipped")
+                else:
+                    meta = {"scene_name": scene["name"], "scene_token": scene["token"],
+                            "timestamp": sample.get("timestamp"), "sample_data_token": record["token"],
+                            "is_key_frame": bool(record["is_key_frame"])}
+                    yield self._frame(token, self.root / record["filename"], meta)
+                token = sample.get("next")
+
+
+def find_versions(root: Path) -> List[str]:
+    """Names of the folders under ``root`` that hold nuScenes tables (a ``sample.json``), sorted."""
+    if not root.is_dir():
+        return []
+    return sorted(p.name for p in root.iterdir() if (p / "sample.json").is_file())
+
+
+def _split_names(split: str) -> Sequence[str]:
+    """Scene names of a split given as a file (one per line) or a comma-separated list."""
+    path = Path(split)
+    if path.is_file():
+        with open(path, encoding="utf-8") as f:
+            lines = (line.split("#", 1)[0].strip() for line in f)
+            names = [line for line in lines if line]
+        if not names:
+            raise SourceError(f"{path}: split file lists no scene")
+        return names
+    names = [n.strip() for n in split.split(",") if n.strip()]
+    if not names or os.sep in split or split.endswith(".txt"):
+        raise SourceError(f"split {split!r} is neither an official split ({', '.join(official_splits())}), "
+                          f"an existing file, nor a comma-separated list of scene names")
+    return names

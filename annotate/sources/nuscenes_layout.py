@@ -1,0 +1,243 @@
+"""Write a small but complete nuScenes v1.0 dataset whose CAM_FRONT key frames are given images.
+
+Used by ``realad demo`` (to run the whole pipeline on a nuScenes-shaped root) and by the tests, which load
+the result with the official devkit. All 13 tables the devkit's ``NuScenes(...)`` loads are written and
+kept consistent: prev/next chains, 2 Hz key frames, camera sweeps between them, a second camera channel,
+ego poses moving forward along their heading, one annotated car per scene and a map mask per location.
+Tokens are 32-hex md5 digests of (seed, table, counter), so the same call writes the same dataset.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import random
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+from PIL import Image
+
+ImageLike = Union[Image.Image, bytes]
+
+KEY_FRAME_INTERVAL_US = 500_000  # samples are annotated at 2 Hz
+START_TIMESTAMP_US = 1_533_151_603_547_590
+SCENE_SPACING_US = 3_600_000_000  # one hour between scenes: their timelines never overlap
+# Rotation (w, x, y, z) of camera axes (x right, y down, z forward) into the ego frame (x forward, z up).
+CAMERAS: Dict[str, Dict[str, Any]] = {
+    "CAM_FRONT": {"translation": [1.70, 0.016, 1.51], "rotation": [0.5, -0.5, 0.5, -0.5]},
+    "CAM_BACK": {"translation": [0.03, 0.0, 1.57], "rotation": [0.5, -0.5, -0.5, 0.5]},
+}
+CATEGORIES = [("vehicle.car", "Vehicle designed primarily for personal use, e.g. sedans, hatch-backs."),
+              ("human.pedestrian.adult", "Adult subcategory.")]
+ATTRIBUTES = [("vehicle.moving", "Vehicle is moving."), ("vehicle.parked", "Vehicle is stationary, no driver."),
+              ("pedestrian.moving", "The human is moving.")]
+VISIBILITIES = [("1", "v0-40", "visibility of whole object is between 0 and 40%"),
+                ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
+                ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
+                ("4", "v80-100", "visibility of whole object is between 80 and 100%")]
+LOCATION = "singapore-onenorth"
+
+
+class _Tokens:
+    """Deterministic nuScenes-style tokens: md5 of (seed, table, running counter)."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self.counts: Dict[str, int] = {}
+
+    def __call__(self, table: str) -> str:
+        n = self.counts.get(table, 0)
+        self.counts[table] = n + 1
+        return hashlib.md5(f"realad-nuscenes:{self.seed}:{table}:{n}".encode()).hexdigest()
+
+
+def write_nuscenes_layout(root: Union[str, Path], scenes: Sequence[Sequence[ImageLike]],
+                          version: str = "v1.0-mini", *, seed: int = 0,
+                          scene_names: Optional[Sequence[str]] = None, sweeps_per_interval: int = 2,
+                          extra_channels: Sequence[str] = ("CAM_BACK",)) -> List[str]:
+    """Write ``root/<version>/*.json``, ``root/samples/``, ``root/sweeps/`` and ``root/maps/``.
+
+    scenes: one list of images per scene (PIL images, saved as JPEG, or encoded JPEG/PNG bytes, written
+      as they are); image ``j`` of scene ``i`` becomes the CAM_FRONT key frame of the scene's ``j``-th sample.
+    scene_names: defaults to ``scene-0001``, ``scene-0002``, ... in the given order.
+    sweeps_per_interval: non-key camera frames written between consecutive key frames (they reuse the
+      preceding key frame's image and point to the preceding sample, as sweeps are not annotated).
+    extra_channels: other cameras (from :data:`CAMERAS`) recorded alongside, reusing the same images, so
+      a reader has to pick the CAM_FRONT records.
+    Returns the sample tokens, scene by scene in the given order, samples in time order.
+    """
+    if not scenes:
+        raise ValueError("write_nuscenes_layout: no scene given")
+    names = list(scene_names) if scene_names is not None else [f"scene-{i + 1:04d}" for i in range(len(scenes))]
+    if len(names) != len(scenes) or len(set(names)) != len(names):
+        raise ValueError(f"write_nuscenes_layout: need {len(scenes)} distinct scene names, got {names}")
+    channels = ["CAM_FRONT"] + [c for c in extra_channels if c != "CAM_FRONT"]
+    unknown = [c for c in channels if c not in CAMERAS]
+    if unknown:
+        raise ValueError(f"write_nuscenes_layout: unknown channel(s) {unknown}; known: {list(CAMERAS)}")
+
+    root = Path(root)
+    tokens = _Tokens(seed)
+    rng = random.Random(seed)
+    t: Dict[str, List[Dict[str, Any]]] = {name: [] for name in (
+        "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+        "sample_annotation", "sample_data", "scene", "sensor", "visibility")}
+
+    categories = {name: tokens("category") for name, _ in CATEGORIES}
+    t["category"] = [{"token": categories[name], "name": name, "description": d} for name, d in CATEGORIES]
+    attributes = {name: tokens("attribute") for name, _ in ATTRIBUTES}
+    t["attribute"] = [{"token": attributes[name], "name": name, "description": d} for name, d in ATTRIBUTES]
+    t["visibility"] = [{"token": tok, "level": level, "description": d} for tok, level, d in VISIBILITIES]
+    sensors = {channel: tokens("sensor") for channel in channels}
+    t["sensor"] = [{"token": sensors[c], "channel": c, "modality": "camera"} for c in channels]
+    map_token = tokens("map")
+
+    sample_tokens: List[str] = []
+    for scene_index, (scene_name, images) in enumerate(zip(names, scenes)):
+        if not images:
+            raise ValueError(f"write_nuscenes_layout: scene {scene_name} has no image")
+        start = START_TIMESTAMP_US + scene_index * SCENE_SPACING_US
+        log_token = tokens("log")
+        logfile = f"n000-{datetime.fromtimestamp(start / 1e6, tz=timezone.utc):%Y-%m-%d-%H-%M-%S}+0000"
+        t["log"].append({"token": log_token, "logfile": logfile, "vehicle": "n000",
+                         "date_captured": logfile[5:15], "location": LOCATION})
+        encoded = [_encode(image) for image in images]
+        calibrations = {}
+        for channel in channels:
+            calibrations[channel] = tokens("calibrated_sensor")
+            width, height = encoded[0][2], encoded[0][3]
+            focal = 1266.4 * width / 1600
+            t["calibrated_sensor"].append({
+                "token": calibrations[channel], "sensor_token": sensors[channel],
+                "translation": CAMERAS[channel]["translation"], "rotation": CAMERAS[channel]["rotation"],
+                "camera_intrinsic": [[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]]})
+        trajectory = _Trajectory(rng, start)
+
+        scene_samples = [tokens("sample") for _ in images]
+        scene_token = tokens("scene")
+        for j, sample_token in enumerate(scene_samples):
+            t["sample"].append({"token": sample_token, "timestamp": start + j * KEY_FRAME_INTERVAL_US,
+                                "prev": scene_samples[j - 1] if j else "",
+                                "next": scene_samples[j + 1] if j + 1 < len(scene_samples) else "",
+                                "scene_token": scene_token})
+        t["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(scene_samples),
+                           "first_sample_token": scene_samples[0], "last_sample_token": scene_samples[-1],
+                           "name": scene_name, "description": f"Synthetic scene {scene_name} written by realad."})
+
+        for channel_index, channel in enumerate(channels):
+            offset = 12_000 + 25_000 * channel_index  # cameras fire slightly after the sample time
+            chain: List[Dict[str, Any]] = []
+            for j, (data, ext, width, height) in enumerate(encoded):
+                frames = [(0, True)] if j + 1 == len(encoded) else \
+                    [(0, True)] + [(k + 1, False) for k in range(sweeps_per_interval)]
+                for k, key_frame in frames:
+                    stamp = start + j * KEY_FRAME_INTERVAL_US + offset + \
+                        k * KEY_FRAME_INTERVAL_US // (sweeps_per_interval + 1)
+                    folder = "samples" if key_frame else "sweeps"
+                    filename = f"{folder}/{channel}/{logfile}__{channel}__{stamp}.{ext}"
+                    path = root / filename
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    path.write_bytes(data)
+                    chain.append({"token": tokens("sample_data"), "sample_token": scene_samples[j],
+                                  "ego_pose_token": _ego_pose(t, tokens, trajectory, stamp),
+                                  "calibrated_sensor_token": calibrations[channel], "timestamp": stamp,
+                                  "fileformat": ext, "is_key_frame": key_frame, "height": height,
+                                  "width": width, "filename": filename})
+            _link(chain)
+            t["sample_data"].extend(chain)
+
+        _annotate_car(t, tokens, trajectory, scene_samples, start, categories, attributes)
+        sample_tokens.extend(scene_samples)
+
+    map_file = f"maps/{map_token}.png"
+    (root / "maps").mkdir(parents=True, exist_ok=True)
+    Image.new("L", (16, 16), 255).save(root / map_file)
+    t["map"] = [{"token": map_token, "log_tokens": [log["token"] for log in t["log"]],
+                 "category": "semantic_prior", "filename": map_file}]
+
+    table_dir = root / version
+    table_dir.mkdir(parents=True, exist_ok=True)
+    for name, records in t.items():
+        (table_dir / f"{name}.json").write_text(json.dumps(records, indent=1) + "\n", encoding="utf-8")
+    return sample_tokens
+
+
+class _Trajectory:
+    """Ego motion of one scene: constant speed along a slowly turning heading (closed form)."""
+
+    def __init__(self, rng: random.Random, start_us: int) -> None:
+        self.start_us = start_us
+        self.x0, self.y0 = rng.uniform(300.0, 1500.0), rng.uniform(300.0, 1500.0)
+        self.yaw0 = rng.uniform(-math.pi, math.pi)
+        self.speed = rng.uniform(3.0, 9.0)  # m/s
+        self.yaw_rate = rng.uniform(-0.05, 0.05)  # rad/s
+
+    def pose(self, stamp_us: int) -> Tuple[List[float], float]:
+        """(translation [x, y, z], yaw) at a timestamp."""
+        dt = (stamp_us - self.start_us) / 1e6
+        yaw = self.yaw0 + self.yaw_rate * dt
+        if abs(self.yaw_rate) < 1e-9:
+            x = self.x0 + self.speed * dt * math.cos(self.yaw0)
+            y = self.y0 + self.speed * dt * math.sin(self.yaw0)
+        else:
+            r = self.speed / self.yaw_rate
+            x = self.x0 + r * (math.sin(yaw) - math.sin(self.yaw0))
+            y = self.y0 - r * (math.cos(yaw) - math.cos(self.yaw0))
+        return [x, y, 0.0], yaw
+
+
+def _yaw_quaternion(yaw: float) -> List[float]:
+    """(w, x, y, z) of a rotation by ``yaw`` about the up axis."""
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+def _ego_pose(t: Dict[str, List[Dict[str, Any]]], tokens: _Tokens, trajectory: _Trajectory, stamp: int) -> str:
+    """Append the ego pose at ``stamp`` and return its token."""
+    translation, yaw = trajectory.pose(stamp)
+    token = tokens("ego_pose")
+    t["ego_pose"].append({"token": token, "timestamp": stamp, "rotation": _yaw_quaternion(yaw),
+                          "translation": translation})
+    return token
+
+
+def _annotate_car(t: Dict[str, List[Dict[str, Any]]], tokens: _Tokens, trajectory: _Trajectory,
+                  samples: List[str], start: int, categories: Dict[str, str], attributes: Dict[str, str]) -> None:
+    """One car driving 15 m ahead of the ego, annotated in every sample of the scene."""
+    instance = tokens("instance")
+    chain = []
+    for j, sample_token in enumerate(samples):
+        (x, y, _), yaw = trajectory.pose(start + j * KEY_FRAME_INTERVAL_US)
+        chain.append({"token": tokens("sample_annotation"), "sample_token": sample_token,
+                      "instance_token": instance, "visibility_token": "4",
+                      "attribute_tokens": [attributes["vehicle.moving"]],
+                      "translation": [x + 15 * math.cos(yaw), y + 15 * math.sin(yaw), 0.85],
+                      "size": [1.9, 4.6, 1.7], "rotation": _yaw_quaternion(yaw),
+                      "num_lidar_pts": 40, "num_radar_pts": 3})
+    _link(chain)
+    t["sample_annotation"].extend(chain)
+    t["instance"].append({"token": instance, "category_token": categories["vehicle.car"],
+                          "nbr_annotations": len(chain), "first_annotation_token": chain[0]["token"],
+                          "last_annotation_token": chain[-1]["token"]})
+
+
+def _link(chain: List[Dict[str, Any]]) -> None:
+    """Set ``prev`` / ``next`` tokens along a time-ordered list of records ("" at the ends)."""
+    for i, record in enumerate(chain):
+        record["prev"] = chain[i - 1]["token"] if i else ""
+        record["next"] = chain[i + 1]["token"] if i + 1 < len(chain) else ""
+
+
+def _encode(image: ImageLike) -> Tuple[bytes, str, int, int]:
+    """(file bytes, extension, width, height): PIL images become JPEG, JPEG/PNG bytes are kept as they are."""
+    if isinstance(image, (bytes, bytearray)):
+        data = bytes(image)
+        with Image.open(io.BytesIO(data)) as probe:
+            ext = {"JPEG": "jpg", "PNG": "png"}.get(probe.format or "")
+            if ext is None:
+                raise ValueError(f"write_nuscenes_layout: image bytes are {probe.format}, expected JPEG or PNG")
+            return data, ext, probe.width, probe.height
+    buffer = io.BytesIO()
+    image.convert("RGB").save(buffer, format="JPEG", quality=90)
+    return buffer.getvalue(), "jpg", image.width, image.height
