@@ -109,6 +109,9 @@ def _register_all() -> None:
     from store.cli import register as register_store
 
     register_store(app)
+    from annotate.sources.cli import register as register_sources
+
+    register_sources(app)
 
 
 _register_all()

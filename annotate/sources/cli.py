@@ -1,0 +1,43 @@
+"""``realad frames``: list what a source would feed the annotator, one JSON object per frame."""
+from __future__ import annotations
+
+import itertools
+import json
+from typing import Any, Dict, Optional
+
+import typer
+
+from annotate.sources import SOURCES, SourceError, open_source
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``realad frames`` to the ``realad`` app."""
+
+    @app.command("frames")
+    def frames_cmd(
+        root: str = typer.Argument(..., help="Dataset root (the manifest file for --source manifest)."),
+        source: str = typer.Option(..., "--source", "-s", help=f"One of: {', '.join(SOURCES)}."),
+        version: Optional[str] = typer.Option(None, "--version", help="nuscenes: table folder, e.g. v1.0-trainval "
+                                                                       "(default v1.0-mini)."),
+        split: Optional[str] = typer.Option(None, "--split", help="nuscenes: official split name (train, val, "
+                                            "mini_train, ...), a file with one scene name per line, or a "
+                                            "comma-separated list of scene names."),
+        limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Stop after this many frames."),
+    ) -> None:
+        """Print one JSON object per frame: key, image_path (absolute), source, meta.
+
+        Problems (frames skipped, images missing) go to stderr, followed by their count.
+        Exit status 2 when the source cannot be opened or read.
+        """
+        options: Dict[str, Any] = {k: v for k, v in (("version", version), ("split", split)) if v is not None}
+        try:
+            src = open_source(source, root, **options)
+            for frame in itertools.islice(src.frames(), limit):
+                typer.echo(json.dumps({"key": frame.key, "image_path": frame.image_path, "source": frame.source,
+                                       "meta": frame.meta}, default=str))
+        except SourceError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+        for problem in src.problems:
+            typer.echo(f"problem: {problem}", err=True)
+        typer.echo(f"{len(src.problems)} problem(s)", err=True)
