@@ -263,12 +263,13 @@ def _mention_pattern(opt: str) -> str:
     return f"{caps}|(?i:{'_'.join(words)})"
 
 
-#: Per category: mentions of any of its one-hot options, to catch "LEFT_TURN or RIGHT_TURN".
+#: Per category: mentions of any of its one-hot options, to catch a value line naming two of them.
 _MENTION_RE: dict[str, re.Pattern[str]] = {
     cat: re.compile(
         r"(?<![A-Za-z0-9])(?:" + "|".join(_mention_pattern(o) for o in OPTIONS[cat]) + r")(?![A-Za-z0-9])")
     for cat in CATEGORIES
 }
+_NO_LABELS = f"no command labels found (expected lines like '{LABELS[CATEGORIES[0]]}: {OPTIONS[CATEGORIES[0]][0]}')"
 _VALUE_SPAN = 400  # characters after a label searched for its value (the value line is cut there)
 
 
@@ -317,7 +318,7 @@ def parse_command(text: Any) -> CommandResult:
         return CommandResult(ok=False, error=bad)
     hits = list(_LABEL_RE.finditer(text))
     if not hits:
-        return CommandResult(ok=False, error="no command labels found (expected lines like 'Direction Control: LEFT_TURN')")
+        return CommandResult(ok=False, error=_NO_LABELS)
     found: dict[str, list[str]] = {cat: [] for cat in CATEGORIES}
     problems: list[str] = []
     for i, hit in enumerate(hits):
@@ -333,8 +334,8 @@ def parse_command(text: Any) -> CommandResult:
             problems.append(f"{LABELS[cat]}: given more than once with different options ({', '.join(found[cat])})")
     missing = [LABELS[cat] for cat in CATEGORIES if not found[cat]
                and not any(p.startswith(LABELS[cat] + ":") for p in problems)]
-    if missing:
-        problems.append(f"missing: {', '.join(missing)}")
+    if missing:  # first, so a long list of bad values cannot hide it
+        problems.insert(0, f"missing: {', '.join(missing)}")
     if problems:
         return CommandResult(ok=False, error=_join(problems))
     choices = {cat: found[cat][0] for cat in CATEGORIES}
