@@ -40,8 +40,12 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None]) -> Path:
-    """Call ``fill(file)`` on a temp file next to ``path``, fsync it, then rename it onto ``path``."""
+def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None], overwrite: bool = True) -> Path:
+    """Call ``fill(file)`` on a temp file next to ``path``, fsync it, then move it onto ``path``.
+
+    With ``overwrite=False`` the move is a hard link, which fails with ``FileExistsError`` when
+    ``path`` exists, so two writers racing for one name can never replace each other's file.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path_for(path)
@@ -50,7 +54,11 @@ def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None]) -> 
             fill(fh)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            os.link(tmp, path)
+            tmp.unlink()
     except BaseException:
         try:
             tmp.unlink()
@@ -61,14 +69,16 @@ def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None]) -> 
     return path
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:
     """Replace ``path`` with ``data`` atomically and durably; returns the path."""
-    return _atomic_write(path, lambda fh: fh.write(data))
+    return _atomic_write(path, lambda fh: fh.write(data), overwrite)
 
 
-def atomic_write_parquet(table: pa.Table, path: str | os.PathLike, **parquet_opts: Any) -> Path:
+def atomic_write_parquet(table: pa.Table, path: str | os.PathLike, *, overwrite: bool = True,
+                         **parquet_opts: Any) -> Path:
     """Write ``table`` as a Parquet file at ``path`` atomically; ``parquet_opts`` go to ``pq.write_table``.
 
-    The schema's metadata is kept (``pq.write_table`` stores it in the footer).
+    The schema's metadata is kept (``pq.write_table`` stores it in the footer). ``overwrite=False``
+    raises ``FileExistsError`` instead of replacing an existing file (and leaves no temp file).
     """
-    return _atomic_write(path, lambda fh: pq.write_table(table, fh, **parquet_opts))
+    return _atomic_write(path, lambda fh: pq.write_table(table, fh, **parquet_opts), overwrite)
