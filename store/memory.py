@@ -1,0 +1,376 @@
+"""Memory buffer for closed-loop driving: reuse the annotations of the most similar stored frame.
+
+The paper's appendix runs the VLM offline: each stored frame keeps an *environment feature vector*
+next to its strategy text and command features; at run time the planner looks up the stored frame
+whose features are most similar (cosine) to the current one and reuses its annotations, so no VLM
+runs in the loop.
+
+Layout (a side table of the annotation store, keyed by the same frame keys)::
+
+    STORE/features/<feature_set>/manifest.json       {"feature_set", "dim", "parts": [...], "rows"}
+    STORE/features/<feature_set>/part-000001-<id>.parquet   columns key: string, features: float32[F]
+
+Each :func:`add_features` call writes one part with :func:`store.atomic.atomic_write_parquet`, then
+replaces the manifest with :func:`store.atomic.atomic_write_bytes` under a file lock, so a reader sees
+the old or the new set of parts, never half a part. A key added again is replaced (the last part that
+holds it wins). Readers list parts from the manifest, never by glob.
+
+Defined behaviour at the edges:
+
+- a zero (or non-finite) feature vector has no cosine similarity: :func:`add_features` refuses it,
+  and :meth:`MemoryBuffer.nearest` refuses a zero query, each naming the row;
+- a stored feature whose key the annotation store lacks (for the chosen annotation set) cannot give
+  annotations to reuse, so it is left out of the search and listed in :attr:`MemoryBuffer.unannotated`
+  (a warning says how many); frames whose annotation is present but invalid stay searchable and come
+  back with their ``strategy_valid`` / ``command_valid`` flags.
+
+Search is exact by default: rows are L2-normalised once at open into one float32 matrix, a query is
+one matmul plus an ``argmax`` (k=1) or ``argpartition`` (k>1), done over row chunks so the score block
+stays under :data:`SCORE_BLOCK_BYTES` for a 1M x 256 buffer and any batch. With ``faiss`` installed
+(the optional extra ``faiss``) an index ``faiss-flat`` / ``faiss-hnsw`` / ``faiss-ivf`` can be used
+instead; :meth:`MemoryBuffer.recall` measures an approximate index against exact search.
+"""
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import re
+import uuid
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from store.atomic import atomic_write_bytes, atomic_write_parquet
+from store.dataloader import lookup_strategy_text
+from store.reader import open_store
+
+FEATURES_DIR = "features"
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "realad.features/1"
+INDEXES = ("exact", "faiss-flat", "faiss-hnsw", "faiss-ivf")
+#: Default annotation columns returned with each neighbour.
+DEFAULT_COLUMNS = ("strategy_text", "strategy_embedding", "command_onehot", "command_index",
+                   "strategy_valid", "command_valid")
+#: Upper bound of the (batch x rows) float32 score block held at once by exact search.
+SCORE_BLOCK_BYTES = 64 << 20
+
+_FEATURE_SET_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+class FeatureDimError(ValueError):
+    """Feature vectors whose size differs from the feature set's recorded size."""
+
+
+def _feature_dir(store_path: str | os.PathLike, feature_set: str) -> Path:
+    if not isinstance(feature_set, str) or not _FEATURE_SET_RE.match(feature_set):
+        raise ValueError(f"feature_set must match {_FEATURE_SET_RE.pattern} (a folder name), got {feature_set!r}")
+    return Path(store_path) / FEATURES_DIR / feature_set
+
+
+def _read_manifest(folder: Path) -> dict | None:
+    path = folder / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    if manifest.get("format") != MANIFEST_FORMAT:
+        raise ValueError(f"{path}: unknown format {manifest.get('format')!r}, expected {MANIFEST_FORMAT!r}")
+    return manifest
+
+
+@contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    """Exclusive lock serialising manifest updates of one feature set across processes."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _check_features(keys: Sequence[str], features: np.ndarray, dim: int | None) -> np.ndarray:
+    """Validate keys and the (N, F) matrix; return the matrix as C-contiguous float32."""
+    arr = np.asarray(features)
+    if arr.ndim != 2:
+        raise FeatureDimError(f"features must be a 2-D array (N, F), got shape {arr.shape}")
+    if len(keys) != arr.shape[0]:
+        raise ValueError(f"{len(keys)} keys but {arr.shape[0]} feature rows")
+    if dim is not None and arr.shape[1] != dim:
+        raise FeatureDimError(f"features have {arr.shape[1]} columns but this feature set stores {dim}-d vectors")
+    if arr.shape[1] == 0:
+        raise FeatureDimError("features must have at least one column")
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise ValueError(f"feature rows with NaN/inf at {np.flatnonzero(bad)[:5].tolist()} (keys {[keys[i] for i in np.flatnonzero(bad)[:5]]})")
+    zero = ~(arr != 0).any(axis=1)
+    if zero.any():
+        raise ValueError(f"all-zero feature rows at {np.flatnonzero(zero)[:5].tolist()} (keys {[keys[i] for i in np.flatnonzero(zero)[:5]]}): "
+                         "a zero vector has no cosine similarity")
+    for i, k in enumerate(keys):
+        if not isinstance(k, str) or not k:
+            raise ValueError(f"key {i} must be a non-empty str, got {k!r}")
+    if len(set(keys)) != len(keys):
+        seen: set[str] = set()
+        dup = next(k for k in keys if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+        raise ValueError(f"duplicate key {dup!r} in one add_features call")
+    return arr
+
+
+def add_features(store_path: str | os.PathLike, keys: Sequence[str], features: np.ndarray,
+                 feature_set: str = "default") -> Path:
+    """Store one environment feature vector per key in the store's ``features/<feature_set>`` table.
+
+    The first call fixes the feature set's size F; later calls with another size raise
+    :class:`FeatureDimError` before anything is written. Returns the written part's path.
+    """
+    keys = [str(k) if isinstance(k, np.str_) else k for k in keys]
+    folder = _feature_dir(store_path, feature_set)
+    with _locked(folder):
+        manifest = _read_manifest(folder)
+        arr = _check_features(keys, features, manifest["dim"] if manifest else None)
+        n, dim = arr.shape
+        manifest = manifest or {"format": MANIFEST_FORMAT, "feature_set": feature_set, "dim": dim, "parts": [], "rows": 0}
+        name = f"part-{len(manifest['parts']) + 1:06d}-{uuid.uuid4().hex[:8]}.parquet"
+        table = pa.table({
+            "key": pa.array(keys, type=pa.string()),
+            "features": pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), dim),
+        }, metadata={b"realad.feature_set": feature_set.encode(), b"realad.feature_dim": str(dim).encode()})
+        path = atomic_write_parquet(table, folder / name, compression="zstd",
+                                    use_byte_stream_split=["features.list.element"],
+                                    row_group_size=max(n, 1))
+        manifest["parts"].append({"file": name, "rows": n})
+        manifest["rows"] += n
+        atomic_write_bytes(folder / MANIFEST, json.dumps(manifest, indent=1).encode())
+    return path
+
+
+def load_features(store_path: str | os.PathLike, feature_set: str = "default") -> tuple[np.ndarray, np.ndarray]:
+    """All stored features of a feature set: ``(keys (N,) object, features (N, F) float32)``.
+
+    Keys are unique; for a key stored more than once, the last part's vector is kept.
+    """
+    folder = _feature_dir(store_path, feature_set)
+    manifest = _read_manifest(folder)
+    if manifest is None:
+        raise FileNotFoundError(f"{folder}: no feature set {feature_set!r} (add_features writes one)")
+    dim = int(manifest["dim"])
+    keys_parts, feat_parts = [], []
+    for part in manifest["parts"]:
+        path = folder / part["file"]
+        try:
+            t = pq.read_table(path)
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise ValueError(f"{path}: unreadable feature part ({exc})") from exc
+        col = t.column("features").combine_chunks()
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        if flat.size != t.num_rows * dim:
+            raise FeatureDimError(f"{path}: holds {flat.size // max(t.num_rows, 1)}-d vectors, manifest says {dim}")
+        keys_parts.append(t.column("key").to_numpy(zero_copy_only=False))
+        feat_parts.append(flat.reshape(t.num_rows, dim))
+    if not keys_parts:
+        return np.empty(0, dtype=object), np.empty((0, dim), dtype=np.float32)
+    keys = np.concatenate(keys_parts)
+    feats = np.concatenate(feat_parts).astype(np.float32, copy=False)
+    if len(keys_parts) > 1:
+        # last occurrence of each key wins, original order otherwise kept
+        _, rev_first = np.unique(keys[::-1], return_index=True)
+        keep = np.sort(len(keys) - 1 - rev_first)
+        if keep.size != keys.size:
+            keys, feats = keys[keep], feats[keep]
+    return keys, feats
+
+
+def normalise_rows(x: np.ndarray, what: str = "query") -> np.ndarray:
+    """Rows of ``x`` scaled to unit L2 norm (float32); a zero row raises ``ValueError`` naming it."""
+    x = np.asarray(x, dtype=np.float32)
+    norms = np.linalg.norm(x, axis=1, keepdims=True)
+    zero = ~(norms[:, 0] > 0) | ~np.isfinite(norms[:, 0])
+    if zero.any():
+        raise ValueError(f"{what} row(s) {np.flatnonzero(zero)[:5].tolist()} are zero or non-finite: no cosine similarity")
+    return x / norms
+
+
+def exact_topk(matrix: np.ndarray, queries: np.ndarray, k: int,
+               block_bytes: int = SCORE_BLOCK_BYTES) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k inner products of each query against the rows of ``matrix`` (both float32, normalised).
+
+    Returns ``(rows (B, k) int64, scores (B, k) float32)`` sorted by descending score. Work goes over
+    row chunks so at most ``block_bytes`` of scores exist at once.
+    """
+    n = matrix.shape[0]
+    b = queries.shape[0]
+    k = min(k, n)
+    chunk = max(k, min(n, block_bytes // (4 * max(b, 1))))
+    best_rows = np.empty((b, 0), dtype=np.int64)
+    best_scores = np.empty((b, 0), dtype=np.float32)
+    for start in range(0, n, chunk):
+        scores = queries @ matrix[start:start + chunk].T  # (B, c)
+        if k == 1:
+            idx = np.argmax(scores, axis=1)[:, None]
+        elif k < scores.shape[1]:
+            idx = np.argpartition(-scores, k - 1, axis=1)[:, :k]
+        else:
+            idx = np.broadcast_to(np.arange(scores.shape[1]), (b, scores.shape[1]))
+        sc = np.take_along_axis(scores, idx, axis=1)
+        if start == 0 and chunk >= n:
+            best_rows, best_scores = idx.astype(np.int64), sc
+            break
+        best_rows = np.concatenate([best_rows, idx + start], axis=1)
+        best_scores = np.concatenate([best_scores, sc], axis=1)
+        if best_rows.shape[1] > k:
+            keep = np.argpartition(-best_scores, k - 1, axis=1)[:, :k]
+            best_rows = np.take_along_axis(best_rows, keep, axis=1)
+            best_scores = np.take_along_axis(best_scores, keep, axis=1)
+    order = np.argsort(-best_scores, axis=1, kind="stable")
+    return np.take_along_axis(best_rows, order, axis=1), np.take_along_axis(best_scores, order, axis=1)
+
+
+@dataclass
+class NearestResult:
+    """Neighbours of a batch of B queries (a single query is a batch of one).
+
+    ``keys`` (B, k) object, ``similarities`` (B, k) float32 cosine in descending order, ``rows``
+    (B, k) int64 rows of the buffer, ``annotations`` column name -> array shaped (B, k, ...).
+    """
+
+    keys: np.ndarray
+    similarities: np.ndarray
+    rows: np.ndarray
+    annotations: dict[str, np.ndarray]
+
+
+class MemoryBuffer:
+    """Nearest-frame search over a feature set, returning the stored annotations of the neighbours.
+
+    Build with :meth:`open`. Holds numpy arrays (and a faiss index when asked for) but no open file
+    or database handle: the store is read once at open and closed.
+    """
+
+    def __init__(self, keys: np.ndarray, matrix: np.ndarray, annotations: dict[str, np.ndarray], *,
+                 feature_set: str, index: str = "exact", unannotated: Sequence[str] = (),
+                 index_options: dict | None = None) -> None:
+        if index not in INDEXES:
+            raise ValueError(f"index must be one of {INDEXES}, got {index!r}")
+        self.keys = keys
+        self.matrix = matrix
+        self.annotations = annotations
+        self.feature_set = feature_set
+        self.dim = int(matrix.shape[1])
+        self.index_kind = index
+        self.unannotated = list(unannotated)
+        self._faiss_index = _build_faiss(index, matrix, **(index_options or {})) if index != "exact" else None
+
+    @classmethod
+    def open(cls, store_path: str | os.PathLike, feature_set: str = "default", annotation_set: str | None = None,
+             index: str = "exact", *, columns: Sequence[str] = DEFAULT_COLUMNS, **index_options) -> "MemoryBuffer":
+        """Load a feature set and the annotations of its keys (``annotation_set`` as in ``Store.lookup``).
+
+        ``index_options`` go to the faiss index (``hnsw_m``, ``ef_search``, ``nlist``, ``nprobe``).
+        """
+        if index not in INDEXES:
+            raise ValueError(f"index must be one of {INDEXES}, got {index!r}")
+        keys, feats = load_features(store_path, feature_set)
+        numeric = [c for c in columns if c != "strategy_text"]
+        with open_store(store_path) as store:
+            looked = store.lookup(keys.tolist(), columns=numeric, missing="mask", annotation_set=annotation_set)
+            if "strategy_text" in columns:
+                looked["strategy_text"] = lookup_strategy_text(store, keys.tolist(), annotation_set)
+        present = looked.pop("present")
+        unannotated = keys[~present].tolist()
+        if unannotated:
+            warnings.warn(f"memory buffer {feature_set!r}: {len(unannotated)} of {len(keys)} feature keys have no "
+                          f"annotation in {store_path} (e.g. {unannotated[:3]}); they are left out of the search",
+                          stacklevel=2)
+        if not present.all():
+            keys, feats = keys[present], feats[present]
+            looked = {c: np.asarray(v)[present] for c, v in looked.items()}
+        matrix = normalise_rows(feats, what="stored feature") if len(feats) else feats
+        return cls(keys, matrix, looked, feature_set=feature_set, index=index, unannotated=unannotated,
+                   index_options=index_options)
+
+    def __len__(self) -> int:
+        return int(self.matrix.shape[0])
+
+    def _queries(self, features: np.ndarray) -> np.ndarray:
+        q = np.asarray(features, dtype=np.float32)
+        if q.ndim == 1:
+            q = q[None, :]
+        if q.ndim != 2 or q.shape[1] != self.dim:
+            raise FeatureDimError(f"query must have shape ({self.dim},) or (B, {self.dim}) for feature set "
+                                  f"{self.feature_set!r}, got {np.asarray(features).shape}")
+        return normalise_rows(q)
+
+    def search(self, features: np.ndarray, k: int = 1, *, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Rows (B, k) and cosine similarities (B, k) of the k nearest stored frames."""
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        if len(self) == 0:
+            raise ValueError(f"memory buffer {self.feature_set!r} holds no annotated frames")
+        q = self._queries(features)
+        if self._faiss_index is None or exact:
+            return exact_topk(self.matrix, q, k)
+        scores, rows = self._faiss_index.search(q, min(k, len(self)))
+        return rows.astype(np.int64), scores.astype(np.float32)
+
+    def nearest(self, features: np.ndarray, k: int = 1) -> NearestResult:
+        """The k most similar stored frames of each query (shape (F,) or (B, F)) with their annotations."""
+        rows, sims = self.search(features, k)
+        safe = np.where(rows < 0, 0, rows)  # faiss marks "fewer than k found" with -1
+        ann = {c: v[safe] for c, v in self.annotations.items()}
+        keys = self.keys[safe]
+        if (rows < 0).any():
+            keys = np.where(rows < 0, None, keys)
+        return NearestResult(keys=keys, similarities=sims, rows=rows, annotations=ann)
+
+    def recall(self, sample: int = 256, k: int = 1, seed: int = 0, noise: float = 0.1) -> float:
+        """recall@k of this buffer's index against exact search on ``sample`` queries.
+
+        Queries are stored vectors plus Gaussian noise (relative scale ``noise``), a stand-in for a
+        frame seen again under slightly different conditions. 1.0 for ``index="exact"``.
+        """
+        rng = np.random.default_rng(seed)
+        n = len(self)
+        picks = rng.choice(n, size=min(sample, n), replace=False)
+        q = self.matrix[picks] + rng.standard_normal((len(picks), self.dim), dtype=np.float32) * (noise / np.sqrt(self.dim))
+        exact_rows, _ = self.search(q, k, exact=True)
+        approx_rows, _ = self.search(q, k)
+        hits = sum(len(set(a.tolist()) & set(e.tolist())) for a, e in zip(approx_rows, exact_rows))
+        return hits / exact_rows.size
+
+
+def _build_faiss(kind: str, matrix: np.ndarray, *, hnsw_m: int = 32, ef_search: int = 64,
+                 ef_construction: int = 80, nlist: int | None = None, nprobe: int = 16):
+    """A faiss inner-product index over normalised rows (cosine); needs the optional ``faiss`` extra."""
+    try:
+        import faiss
+    except ImportError as exc:
+        raise ImportError(f"index={kind!r} needs faiss: pip install 'realad-annotate[faiss]' (or use index='exact')") from exc
+    n, dim = matrix.shape
+    if kind == "faiss-flat":
+        idx = faiss.IndexFlatIP(dim)
+    elif kind == "faiss-hnsw":
+        idx = faiss.IndexHNSWFlat(dim, hnsw_m, faiss.METRIC_INNER_PRODUCT)
+        idx.hnsw.efConstruction = ef_construction
+        idx.hnsw.efSearch = ef_search
+    else:  # faiss-ivf
+        nlist = nlist or max(1, min(4096, int(4 * np.sqrt(max(n, 1)))))
+        nlist = min(nlist, max(1, n))
+        quantizer = faiss.IndexFlatIP(dim)
+        idx = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
+        idx.train(matrix if n <= 64 * nlist else matrix[np.random.default_rng(0).choice(n, 64 * nlist, replace=False)])
+        idx.nprobe = min(nprobe, nlist)
+    if n:
+        idx.add(matrix)
+    return idx
