@@ -357,6 +357,14 @@ def test_frames_cli_limit_and_errors(nuscenes_root, tmp_path):
     assert result.exit_code == 2 and "unknown source 'waymo'" in result.stderr
     result = runner.invoke(app, ["frames", str(tmp_path / "absent"), "--source", "folder"])
     assert result.exit_code == 2 and "not found" in result.stderr
+    result = runner.invoke(app, ["frames", str(root), "--source", "nuscenes", "--read-anno"])
+    assert result.exit_code == 2 and "takes no option read_anno" in result.stderr
+
+
+def test_frames_cli_read_anno(b2d_root):
+    result = CliRunner().invoke(app, ["frames", str(b2d_root), "--source", "bench2drive", "--read-anno", "--limit", "4"])
+    assert result.exit_code == 0, result.output
+    assert [json.loads(line)["meta"]["speed"] for line in result.stdout.splitlines()] == [0.0, 1.0, 2.0, 10.0]
 
 
 def test_frames_cli_subprocess(b2d_root):
@@ -366,6 +374,7 @@ def test_frames_cli_subprocess(b2d_root):
     keys = [json.loads(line)["key"] for line in proc.stdout.splitlines()]
     assert keys[0] == "v1/Accident_Town03_Route101_Weather23_0" and len(keys) == 6
     assert "00001.json.gz" in proc.stderr and "1 problem(s)" in proc.stderr
+    assert "speed" not in json.loads(proc.stdout.splitlines()[0])["meta"]
     bad = subprocess.run([sys.executable, "-m", "annotate.cli", "frames", str(b2d_root / "splits"),
                           "--source", "bench2drive"], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert bad.returncode == 2 and "no Bench2Drive clip" in bad.stderr and bad.stdout == ""

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
+import sys
 from typing import Any, Dict, Optional
 
 import typer
@@ -22,6 +24,8 @@ def register(app: typer.Typer) -> None:
         split: Optional[str] = typer.Option(None, "--split", help="nuscenes: official split name (train, val, "
                                             "mini_train, ...), a file with one scene name per line, or a "
                                             "comma-separated list of scene names."),
+        read_anno: bool = typer.Option(False, "--read-anno", help="bench2drive: add speed, commands, ... from "
+                                                                  "each frame's gzip JSON to meta (slower)."),
         limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Stop after this many frames."),
     ) -> None:
         """Print one JSON object per frame: key, image_path (absolute), source, meta.
@@ -29,7 +33,8 @@ def register(app: typer.Typer) -> None:
         Problems (frames skipped, images missing) go to stderr, followed by their count.
         Exit status 2 when the source cannot be opened or read.
         """
-        options: Dict[str, Any] = {k: v for k, v in (("version", version), ("split", split)) if v is not None}
+        given = (("version", version), ("split", split), ("read_anno", read_anno or None))
+        options: Dict[str, Any] = {k: v for k, v in given if v is not None}
         try:
             src = open_source(source, root, **options)
             for frame in itertools.islice(src.frames(), limit):
@@ -38,6 +43,9 @@ def register(app: typer.Typer) -> None:
         except SourceError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
+        except BrokenPipeError:  # `realad frames ... | head`: the reader has seen enough
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit flush
+            return
         for problem in src.problems:
             typer.echo(f"problem: {problem}", err=True)
         typer.echo(f"{len(src.problems)} problem(s)", err=True)
