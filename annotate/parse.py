@@ -26,8 +26,9 @@ import json
 import math
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 from itertools import islice
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
@@ -226,10 +227,19 @@ _LABEL_TO_CAT: dict[str, str] = {
     " ".join(_label_words(lab)): cat for cat, labs in _CATEGORY_LABELS.items() for lab in labs
 }
 
-_SEP = r"[ \t_\-]{1,3}"  # between label words and option words: spaces, underscores, hyphens
+_SEP = r"[ \t_\-]{1,3}"  # between label words: spaces, underscores, hyphens
+
+
+def _label_alternatives(cat: str) -> str:
+    labels = sorted(_CATEGORY_LABELS[cat], key=len, reverse=True)
+    return "|".join(_SEP.join(map(re.escape, _label_words(lab))) for lab in labels)
+
+
+#: "<Label>:" of any category; the named group that matched (``lastgroup``) is the category.
+#: Within a category the longer label is tried first ("Speed Control" vs "Speed Regulation" share a word).
 _LABEL_RE = re.compile(
-    r"(?<![A-Za-z0-9])(?P<label>"
-    + "|".join(_SEP.join(map(re.escape, k.split())) for k in sorted(_LABEL_TO_CAT, key=len, reverse=True))
+    r"(?<![A-Za-z0-9])(?:"
+    + "|".join(f"(?P<{cat}>{_label_alternatives(cat)})" for cat in CATEGORIES)
     + r")(?![A-Za-z0-9])[ \t*_`'\"]{0,8}[:=]",
     re.IGNORECASE,
 )
@@ -273,6 +283,7 @@ _NO_LABELS = f"no command labels found (expected lines like '{LABELS[CATEGORIES[
 _VALUE_SPAN = 400  # characters after a label searched for its value (the value line is cut there)
 
 
+@lru_cache(maxsize=4096)
 def _option_name(written: str) -> str:
     return written.upper().translate(_NORMALISE)
 
@@ -322,7 +333,7 @@ def parse_command(text: Any) -> CommandResult:
     found: dict[str, list[str]] = {cat: [] for cat in CATEGORIES}
     problems: list[str] = []
     for i, hit in enumerate(hits):
-        cat = _LABEL_TO_CAT[" ".join(re.split(_SEP, hit.group("label").lower()))]
+        cat = hit.lastgroup
         end = hits[i + 1].start() if i + 1 < len(hits) else len(text)
         opt, why = _read_value(cat, text[hit.end(): min(end, hit.end() + _VALUE_SPAN)])
         if why:
@@ -348,34 +359,6 @@ _BRACE_RE = re.compile(r'[{}"\\]')
 _MAX_OBJECTS = 8  # balanced {...} candidates tried before giving up (chatter may hold braces)
 
 
-def _objects(text: str):
-    """Yield (start, end) of successive outermost balanced ``{...}`` spans, JSON-string aware.
-
-    One linear pass over the braces, quotes and backslashes of ``text``; quotes outside an object
-    (chatter) are ignored.
-    """
-    depth, start, in_str, skip = 0, -1, False, -1
-    for m in _BRACE_RE.finditer(text):
-        pos, ch = m.start(), m.group(0)
-        if pos < skip:
-            continue
-        if in_str:
-            if ch == "\\":
-                skip = pos + 2
-            elif ch == '"':
-                in_str = False
-        elif ch == '"':
-            in_str = depth > 0
-        elif ch == "{":
-            if depth == 0:
-                start = pos
-            depth += 1
-        elif ch == "}" and depth > 0:
-            depth -= 1
-            if depth == 0:
-                yield start, pos + 1
-
-
 class _DuplicateKey(ValueError):
     pass
 
@@ -389,17 +372,61 @@ def _pairs_no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _decode(candidate: str) -> tuple[Any, str | None]:
-    """json.loads with duplicate keys refused; (value, None) or (None, reason)."""
-    try:
-        return json.loads(candidate, object_pairs_hook=_pairs_no_duplicates), None
-    except _DuplicateKey as exc:
-        return None, f"key {exc.args[0]!r} appears twice in one object"
-    except (ValueError, RecursionError) as exc:
-        hint = " (the prompt's <probability> placeholder was echoed)" if "<probability>" in candidate else ""
-        return None, f"not valid JSON: {exc}{hint}"
+_DECODER = json.JSONDecoder(object_pairs_hook=_pairs_no_duplicates)
 
 
+def _object_end(text: str, start: int) -> int | None:
+    """Index just past the balanced ``{...}`` opening at ``text[start]`` (JSON-string aware).
+
+    Only the braces, quotes and backslashes are visited; None when it is never closed.
+    """
+    depth, in_str, skip = 0, False, -1
+    for m in _BRACE_RE.finditer(text, start):
+        pos, ch = m.start(), m.group(0)
+        if pos < skip:
+            continue
+        if in_str:
+            if ch == "\\":
+                skip = pos + 2
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch == "{":
+            depth += 1
+        elif ch == "}":
+            depth -= 1
+            if depth == 0:
+                return pos + 1
+    return None
+
+
+def _objects(text: str) -> Iterator[tuple[Any, str | None]]:
+    """Successive outermost ``{...}`` of ``text`` as (decoded value, None) or (None, reason).
+
+    Each is decoded in place by the C JSON scanner (duplicate keys refused); only one that fails
+    is walked brace by brace to find where the next candidate may start.
+    """
+    pos = text.find("{")
+    while pos >= 0:
+        try:
+            value, end = _DECODER.raw_decode(text, pos)
+            yield value, None
+        except (ValueError, RecursionError) as exc:  # _DuplicateKey is a ValueError
+            end = _object_end(text, pos)
+            if end is None:
+                yield None, f"no complete JSON object: the '{{' at character {pos} is never closed"
+                return
+            if isinstance(exc, _DuplicateKey):
+                yield None, f"key {exc.args[0]!r} appears twice in one object"
+            else:
+                hint = " (the prompt's <probability> placeholder was echoed)" \
+                    if "<probability>" in text[pos:end] else ""
+                yield None, f"not valid JSON: {exc}{hint}"
+        pos = text.find("{", end)
+
+
+@lru_cache(maxsize=4096)
 def _label_key(key: str) -> str:
     return " ".join(re.split(r"[\s_\-]+", key.strip(" \t*_`").lower()))
 
@@ -418,6 +445,43 @@ def _probability(value: Any) -> float | None:
     return None
 
 
+def _read_category(cat: str, value: Any, problems: list[str]) -> dict[str, float] | None:
+    """One category's option probabilities in canonical order; reasons go to ``problems``."""
+    label, options = LABELS[cat], PROB_OPTIONS[cat]
+    if not isinstance(value, dict):
+        problems.append(f"{label}: expected an object of option probabilities, got {type(value).__name__}")
+        return None
+    got: dict[str, float] = {}
+    seen: set[str] = set()
+    before = len(problems)
+    for okey, ovalue in value.items():
+        opt = okey if okey in options else _option_name(okey.strip(" \t*_`"))
+        if opt not in options:
+            problems.append(f"{label}: {okey!r} is not one of its options ({', '.join(options)})")
+            continue
+        if opt in seen:
+            problems.append(f"{label}: option {opt} given twice")
+            continue
+        seen.add(opt)
+        p = _probability(ovalue)
+        if p is None:
+            problems.append(f"{label}: {opt} must be a number, got {json.dumps(ovalue)[:40]}")
+        elif not (math.isfinite(p) and 0.0 <= p <= 1.0):
+            problems.append(f"{label}: {opt} = {p} is not a probability in [0, 1]")
+        else:
+            got[opt] = p
+    absent = [o for o in options if o not in seen]
+    if absent:
+        problems.append(f"{label}: missing option(s) {', '.join(absent)}")
+    if len(problems) > before:
+        return None
+    total = math.fsum(got.values())
+    if abs(total - 1.0) > PROB_SUM_TOLERANCE + 1e-9:
+        problems.append(f"{label}: probabilities sum to {total:.4g}, not 1 (tolerance {PROB_SUM_TOLERANCE})")
+        return None
+    return {o: got[o] for o in options}
+
+
 def _read_probs(obj: Mapping[str, Any]) -> tuple[dict[str, dict[str, float]] | None, list[str]]:
     """Per-category probabilities from a decoded object, or the list of what is wrong."""
     by_cat: dict[str, tuple[str, Any]] = {}
@@ -433,42 +497,7 @@ def _read_probs(obj: Mapping[str, Any]) -> tuple[dict[str, dict[str, float]] | N
     missing = [LABELS[c] for c in CATEGORIES if c not in by_cat]
     if missing:
         problems.append(f"missing categories: {', '.join(missing)}")
-    probs: dict[str, dict[str, float]] = {}
-    for cat in CATEGORIES:
-        if cat not in by_cat:
-            continue
-        key, value = by_cat[cat]
-        label = LABELS[cat]
-        if not isinstance(value, dict):
-            problems.append(f"{label}: expected an object of option probabilities, got {type(value).__name__}")
-            continue
-        got: dict[str, float] = {}
-        wrong: set[str] = set()  # options present but unusable (already reported)
-        for okey, ovalue in value.items():
-            opt = _option_name(okey.strip(" \t*_`"))
-            if opt not in PROB_OPTIONS[cat]:
-                problems.append(f"{label}: {okey!r} is not one of its options ({', '.join(PROB_OPTIONS[cat])})")
-                continue
-            if opt in got:
-                problems.append(f"{label}: option {opt} given twice")
-                continue
-            p = _probability(ovalue)
-            if p is None:
-                problems.append(f"{label}: {opt} must be a number, got {json.dumps(ovalue)[:40]}")
-                wrong.add(opt)
-            elif not math.isfinite(p) or not 0.0 <= p <= 1.0:
-                problems.append(f"{label}: {opt} = {p} is not a probability in [0, 1]")
-                wrong.add(opt)
-            else:
-                got[opt] = p
-        absent = [o for o in PROB_OPTIONS[cat] if o not in got and o not in wrong]
-        if absent:
-            problems.append(f"{label}: missing option(s) {', '.join(absent)}")
-        elif len(got) == len(PROB_OPTIONS[cat]):
-            total = math.fsum(got.values())
-            if abs(total - 1.0) > PROB_SUM_TOLERANCE + 1e-9:
-                problems.append(f"{label}: probabilities sum to {total:.4g}, not 1 (tolerance {PROB_SUM_TOLERANCE})")
-            probs[cat] = {o: got[o] for o in PROB_OPTIONS[cat]}
+    probs = {cat: _read_category(cat, by_cat[cat][1], problems) for cat in CATEGORIES if cat in by_cat}
     return (probs if not problems else None), problems
 
 
@@ -488,8 +517,7 @@ def parse_command_probs(text: Any) -> ProbsResult:
     if bad:
         return ProbsResult(ok=False, error=bad)
     first_error: str | None = None
-    for start, end in islice(_objects(text), _MAX_OBJECTS):
-        obj, why = _decode(text[start:end])
+    for obj, why in islice(_objects(text), _MAX_OBJECTS):
         if why is None and isinstance(obj, dict) and any(_label_key(k) in _LABEL_TO_CAT for k in obj):
             probs, problems = _read_probs(obj)
             if problems:

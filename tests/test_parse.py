@@ -320,7 +320,7 @@ INVALID_PROBS = {
     "echoed placeholder": (Path(__file__).resolve().parents[1].joinpath("prompts", "paper_command_probs.txt")
                            .read_text().split("Output Format")[1], ["not valid JSON", "<probability>"]),
     "trailing comma": (PAPER_PROBS.replace("0.8\n", "0.8,\n"), ["not valid JSON"]),
-    "unclosed": (PAPER_PROBS[:-1], ["no JSON object found"]),
+    "unclosed": (PAPER_PROBS[:-1], ["no complete JSON object", "character 0 is never closed"]),
     "no category": (json.dumps({"answer": 1}), ["names none of the command categories"]),
     "missing category": (json.dumps({PAPER_PROB_LABELS[c]: v for c, v in PROBS.items() if c != "lane"}),
                          ["missing categories: Lane Management"]),
