@@ -144,6 +144,7 @@ _EMPHASIS_LEAD = re.compile(r"^(?:\*{1,3}|_{1,3})")
 _OPENING_RE = re.compile(r"when\s+driving\s+in\s+the\s+current\s+scenario(?![A-Za-z0-9])", re.IGNORECASE)
 _EMPHASIS_AFTER_OPENING = re.compile(r"\*{1,3}|_{1,3}")
 _WORD_RE = re.compile(r"[^\W_]+")
+_COLON_RE = re.compile("[:\uff1a]")  # ASCII or full-width colon
 
 
 def _strip_emphasis(text: str) -> str:
@@ -188,8 +189,9 @@ def parse_strategy(text: Any) -> StrategyResult:
 
     Valid when, after stripping whitespace, markdown emphasis and one pair of enclosing quotes,
     the answer begins (case-insensitively) with "When driving in the current scenario" and has
-    at least three words after the template's colon (the first ``:`` after that opening). The
-    cleaned text is returned in ``text``; the answer may span several paragraphs.
+    at least three words after the template's colon (the first ``:`` after that opening; a
+    full-width colon counts too). The cleaned text is returned in ``text``; the answer may span
+    several paragraphs.
     """
     bad = _not_text(text)
     if bad:
@@ -199,7 +201,8 @@ def parse_strategy(text: Any) -> StrategyResult:
     if not m:
         return StrategyResult(
             ok=False, error=f'answer does not begin with "{STRATEGY_OPENING}": it begins {_quote_start(cleaned)}')
-    colon = cleaned.find(":", m.end())
+    found = _COLON_RE.search(cleaned, m.end())
+    colon = found.start() if found else -1
     if colon < 0:
         return StrategyResult(
             ok=False, error="no ':' after the opening: the template is '...the driving decision-making thinking process is: ...'")
@@ -240,7 +243,7 @@ def _label_alternatives(cat: str) -> str:
 _LABEL_RE = re.compile(
     r"(?<![A-Za-z0-9])(?:"
     + "|".join(f"(?P<{cat}>{_label_alternatives(cat)})" for cat in CATEGORIES)
-    + r")(?![A-Za-z0-9])[ \t*_`'\"]{0,8}[:=]",
+    + r")(?![A-Za-z0-9])[ \t*_`'\"]{0,8}[:=\uff1a]",  # ':' '=' or the full-width colon
     re.IGNORECASE,
 )
 
@@ -332,19 +335,20 @@ def parse_command(text: Any) -> CommandResult:
         return CommandResult(ok=False, error=_NO_LABELS)
     found: dict[str, list[str]] = {cat: [] for cat in CATEGORIES}
     problems: list[str] = []
+    bad_value: set[str] = set()  # categories with a label whose value was refused
     for i, hit in enumerate(hits):
         cat = hit.lastgroup
         end = hits[i + 1].start() if i + 1 < len(hits) else len(text)
         opt, why = _read_value(cat, text[hit.end(): min(end, hit.end() + _VALUE_SPAN)])
         if why:
             problems.append(why)
+            bad_value.add(cat)
         elif opt not in found[cat]:
             found[cat].append(opt)
     for cat in CATEGORIES:
         if len(found[cat]) > 1:
             problems.append(f"{LABELS[cat]}: given more than once with different options ({', '.join(found[cat])})")
-    missing = [LABELS[cat] for cat in CATEGORIES if not found[cat]
-               and not any(p.startswith(LABELS[cat] + ":") for p in problems)]
+    missing = [LABELS[cat] for cat in CATEGORIES if not found[cat] and cat not in bad_value]
     if missing:  # first, so a long list of bad values cannot hide it
         problems.insert(0, f"missing: {', '.join(missing)}")
     if problems:

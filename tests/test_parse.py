@@ -58,6 +58,7 @@ def test_strategy_valid_forms_clean_to_the_same_text(answer):
         GOOD.replace("driving in the", "driving\n in  the"),
         f"{GOOD}\n\nSecond paragraph: watch the cyclist.",
         f"{OPENING}: keep a safe distance.",  # the colon right after the opening
+        f"{OPENING}, the driving decision-making thinking process is\uff1aslow down now.",  # full-width colon
     ],
 )
 def test_strategy_valid_variants_keep_their_text(answer):
@@ -142,6 +143,7 @@ VALID_COMMANDS = {
     "prose mentioning an option word": CANON.replace("NO_ACTION", "NO_ACTION (no need to brake or park)"),
     "value on the next line": CANON.replace("Speed Control: ", "Speed Control:\n"),
     "equals sign": CANON.replace("Lane Management:", "Lane Management ="),
+    "full-width colon": CANON.replace("Speed Control:", "Speed Control\uff1a"),
     "same option twice": CANON + "\nDirection Control: LEFT_TURN",
     "type-list aliases": CANON.replace("Direction Control", "Primary Direction Control")
                               .replace("Lane Management", "Lane Positioning")
