@@ -8,6 +8,7 @@ Public API (see the modules for details):
 - errors (``store.errors``): :class:`StoreError` and its subclasses.
 """
 from store.atomic import atomic_write_bytes, atomic_write_parquet
+from store.compact import compact
 from store.errors import (
     AnnotationSetError,
     BadShardError,
@@ -20,6 +21,6 @@ from store.writer import StoreWriter
 
 __all__ = [
     "AnnotationSetError", "BadShardError", "MissingKeysError", "StoreError", "StoreMismatchError",
-    "LOOKUP_COLUMNS", "Store", "StoreWriter", "atomic_write_bytes", "atomic_write_parquet",
+    "LOOKUP_COLUMNS", "Store", "StoreWriter", "atomic_write_bytes", "atomic_write_parquet", "compact",
     "open_store", "pending",
 ]

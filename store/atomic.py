@@ -40,7 +40,7 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None], overwrite: bool = True) -> Path:
+def atomic_write_with(path: str | os.PathLike, fill: Callable[[BinaryIO], None], overwrite: bool = True) -> Path:
     """Call ``fill(file)`` on a temp file next to ``path``, fsync it, then move it onto ``path``.
 
     With ``overwrite=False`` the move is a hard link, which fails with ``FileExistsError`` when
@@ -71,7 +71,7 @@ def _atomic_write(path: str | os.PathLike, fill: Callable[[BinaryIO], None], ove
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:
     """Replace ``path`` with ``data`` atomically and durably; returns the path."""
-    return _atomic_write(path, lambda fh: fh.write(data), overwrite)
+    return atomic_write_with(path, lambda fh: fh.write(data), overwrite)
 
 
 def atomic_write_parquet(table: pa.Table, path: str | os.PathLike, *, overwrite: bool = True,
@@ -81,4 +81,4 @@ def atomic_write_parquet(table: pa.Table, path: str | os.PathLike, *, overwrite:
     The schema's metadata is kept (``pq.write_table`` stores it in the footer). ``overwrite=False``
     raises ``FileExistsError`` instead of replacing an existing file (and leaves no temp file).
     """
-    return _atomic_write(path, lambda fh: pq.write_table(table, fh, **parquet_opts), overwrite)
+    return atomic_write_with(path, lambda fh: pq.write_table(table, fh, **parquet_opts), overwrite)

@@ -1,8 +1,321 @@
-"""``realad query | show | stats | export | store compact`` (registered into the main app)."""
+"""``realad query | show | stats | export | store compact`` (registered into the main app).
+
+Every command takes ``--skip-bad`` (leave out bad shards, warn on stderr about each) and turns
+store errors into one ``error: ...`` line on stderr and exit code 2, never a traceback.
+"""
 from __future__ import annotations
 
+import contextlib
+import csv
+import datetime as _dt
+import io
+import json
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
 import typer
+
+from schemas import CATEGORIES, OPTIONS, annotation_schema
+from store.atomic import atomic_write_with
+from store.compact import compact
+from store.errors import StoreError
+from store.manifest import SHARD_DIR
+from store.reader import Store, open_store
+from store.writer import parquet_options
+
+_SKIP_BAD = typer.Option(False, "--skip-bad", help="Leave out unreadable or foreign shards (each is reported on stderr).")
+
+
+@contextlib.contextmanager
+def _cli_errors() -> Iterator[None]:
+    """Turn expected failures into ``error: ...`` on stderr and exit code 2."""
+    try:
+        yield
+    except (StoreError, ValueError, OSError, duckdb.Error, pa.ArrowException) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+
+
+def _open(path: str, skip_bad: bool) -> Store:
+    store = open_store(path, skip_bad=skip_bad)
+    for item in store.skipped:
+        typer.echo(f"warning: skipped {item}", err=True)
+    return store
+
+
+def _plain(value: Any) -> Any:
+    """A value as JSON-able Python (timestamps as ISO 8601)."""
+    if isinstance(value, (_dt.datetime, _dt.date)):
+        return value.isoformat()
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def _cell(value: Any, width: int = 48) -> str:
+    """A value shortened for an aligned text table (long vectors show their head and length)."""
+    if isinstance(value, list) and len(value) > 6:
+        head = ", ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in value[:3])
+        text = f"[{head}, ... ({len(value)})]"
+    elif isinstance(value, float):
+        text = f"{value:.6g}"
+    else:
+        text = "" if value is None else str(_plain(value))
+    text = text.replace("\n", "\\n")
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def _format_table(table: pa.Table) -> str:
+    rows = table.to_pylist()
+    names = table.column_names
+    cells = [[_cell(r[n]) for n in names] for r in rows]
+    widths = [max([len(n)] + [len(c[i]) for c in cells]) for i, n in enumerate(names)]
+    lines = ["  ".join(n.ljust(w) for n, w in zip(names, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in cells]
+    lines.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(lines)
+
+
+def _format_csv(table: pa.Table) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(table.column_names)
+    for r in table.to_pylist():
+        writer.writerow([json.dumps(_plain(v)) if isinstance(v, (list, dict)) else ("" if v is None else _plain(v))
+                         for v in r.values()])
+    return buf.getvalue()
+
+
+def _emit(text: str, out: Optional[str]) -> None:
+    if out:
+        atomic_write_with(out, lambda fh: fh.write(text.encode()))
+    else:
+        typer.echo(text, nl=not text.endswith("\n"))
 
 
 def register(app: typer.Typer) -> None:
     """Add the store's subcommands to the ``realad`` app."""
+
+    @app.command("query")
+    def query_cmd(
+        store: str = typer.Argument(..., help="Store folder."),
+        sql: str = typer.Argument(..., help="SQL over the views `annotations` (newest per key and set) and `annotations_all`."),
+        fmt: str = typer.Option("table", "--format", help="table | csv | json"),
+        out: Optional[str] = typer.Option(None, "--out", help="Write the result to this file instead of stdout."),
+        skip_bad: bool = _SKIP_BAD,
+    ) -> None:
+        """Run SQL over a store (DuckDB); e.g. `realad query STORE "SELECT speed, count(*) FROM annotations GROUP BY 1"`."""
+        with _cli_errors():
+            if fmt not in ("table", "csv", "json"):
+                raise ValueError(f"--format must be table, csv or json, not {fmt!r}")
+            result = _open(store, skip_bad).sql(sql)
+            if fmt == "json":
+                text = json.dumps([_plain(r) for r in result.to_pylist()], indent=1) + "\n"
+            elif fmt == "csv":
+                text = _format_csv(result)
+            else:
+                text = _format_table(result) + "\n"
+            _emit(text, out)
+
+    @app.command("show")
+    def show_cmd(
+        store: str = typer.Argument(..., help="Store folder."),
+        key: str = typer.Argument(..., help="Frame key (nuScenes sample token, Bench2Drive `v1/<clip>_<frame>`, ...)."),
+        as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
+        skip_bad: bool = _SKIP_BAD,
+    ) -> None:
+        """Everything stored for one frame, in every annotation set: answers of every attempt, seeds, errors."""
+        with _cli_errors():
+            st = _open(store, skip_bad)
+            rows = st.sql("SELECT * FROM annotations_all WHERE key = $k ORDER BY annotation_set, shadowed, created_at DESC",
+                          {"k": key}).to_pylist()
+            if not rows:
+                n = st.sql("SELECT count(DISTINCT key) AS n FROM annotations").column("n")[0].as_py()
+                raise StoreError(f"key {key!r} is not in store {store} ({n} keys stored)")
+            if as_json:
+                typer.echo(json.dumps([_plain(r) for r in rows], indent=1))
+            else:
+                typer.echo("\n".join(_show_row(r) for r in rows))
+
+    @app.command("stats")
+    def stats_cmd(
+        store: str = typer.Argument(..., help="Store folder."),
+        as_json: bool = typer.Option(False, "--json", help="Print the statistics as JSON."),
+        top: int = typer.Option(10, "--top", help="How many of the most frequent failures to list."),
+        skip_bad: bool = _SKIP_BAD,
+    ) -> None:
+        """Rows, keys, annotation sets, validity rates, attempts, command distribution, failures, shards."""
+        with _cli_errors():
+            stats = store_stats(_open(store, skip_bad), top=top)
+            typer.echo(json.dumps(stats, indent=1) if as_json else _format_stats(stats))
+
+    @app.command("export")
+    def export_cmd(
+        store: str = typer.Argument(..., help="Store folder."),
+        fmt: str = typer.Option(..., "--format", help="jsonl | parquet"),
+        out: str = typer.Option(..., "--out", help="Output file (written atomically)."),
+        annotation_set: Optional[str] = typer.Option(None, "--annotation-set", help="Only this annotation set (id or unique prefix)."),
+        skip_bad: bool = _SKIP_BAD,
+    ) -> None:
+        """Export the current rows (newest per key and set) as JSON lines or one Parquet file."""
+        with _cli_errors():
+            if fmt not in ("jsonl", "parquet"):
+                raise ValueError(f"--format must be jsonl or parquet, not {fmt!r}")
+            st = _open(store, skip_bad)
+            where, params = "", None
+            if annotation_set is not None:
+                where, params = "WHERE annotation_set = $s", {"s": st.resolve_set(annotation_set)}
+            reader = st.sql_reader(f"SELECT * FROM annotations {where} ORDER BY annotation_set, key", params)
+            rows = export_rows(reader, out, fmt, st)
+            typer.echo(f"exported {rows} rows to {out}", err=True)
+
+    store_app = typer.Typer(help="Maintain a store.", no_args_is_help=True)
+    app.add_typer(store_app, name="store")
+
+    @store_app.command("compact")
+    def compact_cmd(
+        store: str = typer.Argument(..., help="Store folder."),
+        skip_bad: bool = _SKIP_BAD,
+    ) -> None:
+        """Rewrite the store without shadowed rows (older answers for a key and set); merge small shards."""
+        with _cli_errors():
+            result = compact(store, skip_bad=skip_bad)
+            for item in result.pop("skipped", []):
+                typer.echo(f"warning: skipped {item}", err=True)
+            typer.echo(json.dumps(result))
+
+
+def export_rows(reader: pa.RecordBatchReader, out: str, fmt: str, st: Store) -> int:
+    """Stream ``reader`` into ``out`` (jsonl or Parquet of the annotation schema); rows written."""
+    count = 0
+
+    def fill(fh: Any) -> None:
+        nonlocal count
+        if fmt == "jsonl":
+            for batch in reader:
+                for r in batch.to_pylist():
+                    fh.write((json.dumps(_plain(r)) + "\n").encode())
+                count += batch.num_rows
+            return
+        schema = annotation_schema(st.embedding_dim, st.encoder_id)
+        opts = parquet_options(schema, 65536)
+        row_group_size = opts.pop("row_group_size")
+        with pq.ParquetWriter(fh, schema, **opts) as writer:
+            for batch in reader:
+                writer.write_batch(batch.select(schema.names).cast(schema), row_group_size=row_group_size)
+                count += batch.num_rows
+
+    atomic_write_with(out, fill)
+    return count
+
+
+def _seed_text(seed: Any) -> str:
+    return "greedy" if seed is None else f"seed {seed}"
+
+
+def _indent(text: Optional[str], prefix: str = "      ") -> str:
+    if text is None:
+        return prefix + "(none)"
+    return "\n".join(prefix + line for line in (text.splitlines() or [""]))
+
+
+def _show_row(r: dict[str, Any]) -> str:
+    """One stored row of a frame, readable: set identity, strategy and command with every attempt."""
+    state = "shadowed by a newer row" if r["shadowed"] else "current"
+    lines = [
+        f"== annotation set {r['annotation_set']} ({state})",
+        f"   model {r['model_id']} via {r['backend']}, command mode {r['command_mode']}, encoder {r['encoder_id']}",
+        f"   prompts: strategy {r['strategy_prompt_id']} ({r['strategy_prompt_sha256'][:12]}), "
+        f"command {r['command_prompt_id']} ({r['command_prompt_sha256'][:12]})",
+        f"   run {r['run_id']}, created {_plain(r['created_at'])}, {r['shard']} row {r['shard_row']}",
+        f"   frame {r['key']} from {r['source']}: {r['image_path']}",
+    ]
+    if r["meta"]:
+        lines.append(f"   meta {r['meta']}")
+    if r["error"]:
+        lines.append(f"   ERROR {r['error']}")
+    lines.append(f"-- strategy: {'valid' if r['strategy_valid'] else 'INVALID'}, {r['strategy_attempts']} attempt(s)")
+    lines.append(_indent(r["strategy_text"], "   text: ") if r["strategy_text"] else "   text: (none)")
+    if r["strategy_error"]:
+        lines.append(f"   error: {r['strategy_error']}")
+    for i, (raw, seed) in enumerate(zip(r["strategy_raw"], r["strategy_seeds"] or []), 1):
+        lines += [f"   attempt {i} ({_seed_text(seed)}):", _indent(raw)]
+    lines.append(f"-- command: {'valid' if r['command_valid'] else 'INVALID'}, {r['command_attempts']} attempt(s)")
+    lines.append("   " + ", ".join(f"{c}={r[c]}" for c in CATEGORIES))
+    if r["command_onehot"] is not None:
+        lines.append(f"   onehot {r['command_onehot']}")
+    if r["command_probs"] is not None:
+        lines.append("   probs " + ", ".join(f"{p:.3f}" for p in r["command_probs"]))
+    if r["command_error"]:
+        lines.append(f"   error: {r['command_error']}")
+    for i, (raw, seed) in enumerate(zip(r["command_raw"], r["command_seeds"] or []), 1):
+        lines += [f"   attempt {i} ({_seed_text(seed)}):", _indent(raw)]
+    return "\n".join(lines) + "\n"
+
+
+def store_stats(st: Store, *, top: int = 10) -> dict[str, Any]:
+    """What a store holds, as plain data (the `realad stats` output)."""
+    one = lambda q, p=None: st.sql(q, p).to_pylist()  # noqa: E731
+    totals = one("SELECT count(*) AS rows, count(*) FILTER (WHERE shadowed) AS shadowed, "
+                 "count(DISTINCT key) AS keys FROM annotations_all")[0]
+    sets = []
+    for info in st.annotation_sets():
+        p = {"s": info["id"]}
+        rates = one("SELECT count(*) AS rows, avg(strategy_valid::INT) AS strategy_valid, avg(command_valid::INT) AS command_valid, "
+                    "avg((strategy_valid AND command_valid)::INT) AS both_valid, count(error) AS errors, "
+                    "avg((strategy_attempts = 1)::INT) AS strategy_first_try, avg((command_attempts = 1)::INT) AS command_first_try "
+                    "FROM annotations WHERE annotation_set = $s", p)[0]
+        attempts = {}
+        for col, prompt in (("strategy_attempts", info.get("strategy_prompt_id")), ("command_attempts", info.get("command_prompt_id"))):
+            hist = one(f"SELECT {col} AS n, count(*) AS c FROM annotations WHERE annotation_set = $s GROUP BY 1 ORDER BY 1", p)
+            attempts[col] = {"prompt": prompt, "histogram": {str(h["n"]): h["c"] for h in hist}}
+        commands = {}
+        for cat in CATEGORIES:
+            dist = {h["v"] if h["v"] is not None else "(invalid)": h["c"] for h in
+                    one(f"SELECT {cat} AS v, count(*) AS c FROM annotations WHERE annotation_set = $s GROUP BY 1", p)}
+            commands[cat] = {opt: dist.pop(opt, 0) for opt in OPTIONS[cat]} | dist
+        failures = one(
+            "SELECT kind, message, count(*) AS count FROM ("
+            " SELECT 'error' AS kind, error AS message FROM annotations WHERE annotation_set = $s AND error IS NOT NULL"
+            " UNION ALL SELECT 'strategy', strategy_error FROM annotations WHERE annotation_set = $s AND NOT strategy_valid"
+            " UNION ALL SELECT 'command', command_error FROM annotations WHERE annotation_set = $s AND NOT command_valid"
+            f") GROUP BY 1, 2 ORDER BY count DESC, kind, message LIMIT {int(top)}", p)
+        sets.append({**info, **rates, "attempts": attempts, "commands": commands, "failures": failures})
+    listed = {s.path.name for s in st.shards}
+    folder = Path(st.root) / SHARD_DIR
+    stray = sorted(n for n in (p.name for p in folder.iterdir()) if n not in listed) if folder.is_dir() else []
+    shard_bytes = sum(s.path.stat().st_size for s in st.shards if s.path.exists())
+    return {"store": str(st.root), "embedding_dim": st.embedding_dim, "encoder_id": st.encoder_id,
+            "schema_version": st.manifest.schema_version, **totals, "annotation_sets": sets,
+            "shards": {"count": len(st.shards), "bytes": shard_bytes, "unlisted_files": stray},
+            "skipped": list(st.skipped)}
+
+
+def _format_stats(s: dict[str, Any]) -> str:
+    pct = lambda v: "n/a" if v is None else f"{100 * v:.1f}%"  # noqa: E731
+    lines = [f"store {s['store']}: {s['rows']} rows ({s['shadowed']} shadowed), {s['keys']} keys, "
+             f"embedding {s['embedding_dim']}-d by {s['encoder_id']}, schema v{s['schema_version']}",
+             f"shards: {s['shards']['count']} ({s['shards']['bytes'] / 1e6:.1f} MB)"
+             + (f", {len(s['shards']['unlisted_files'])} unlisted file(s) ignored" if s["shards"]["unlisted_files"] else "")]
+    for item in s["skipped"]:
+        lines.append(f"skipped: {item}")
+    for a in s["annotation_sets"]:
+        lines += ["", f"annotation set {a['id']}: model {a.get('model_id')} ({a.get('backend')}), mode {a.get('command_mode')}, "
+                      f"prompts {a.get('strategy_prompt_id')} / {a.get('command_prompt_id')}",
+                  f"  {a['rows']} current rows; valid: strategy {pct(a['strategy_valid'])}, command {pct(a['command_valid'])}, "
+                  f"both {pct(a['both_valid'])}; first try: strategy {pct(a['strategy_first_try'])}, "
+                  f"command {pct(a['command_first_try'])}; frames with errors: {a['errors']}"]
+        for col, h in a["attempts"].items():
+            hist = ", ".join(f"{n}: {c}" for n, c in h["histogram"].items())
+            lines.append(f"  {col} ({h['prompt']}): {hist}")
+        for cat, dist in a["commands"].items():
+            lines.append(f"  {cat}: " + ", ".join(f"{k} {v}" for k, v in dist.items()))
+        if a["failures"]:
+            lines.append("  most frequent failures:")
+            lines += [f"    {f['count']:>6}  {f['kind']}: {f['message']}" for f in a["failures"]]
+    return "\n".join(lines)

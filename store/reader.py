@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from schemas import CATEGORIES, ONEHOT_SIZE, OPTIONS, PROB_SIZE
 from store.errors import AnnotationSetError, MissingKeysError, StoreError
 from store.keyindex import KeyIndex, arrow_to_fixed, key_width
-from store.manifest import Manifest
+from store.manifest import MANIFEST_NAME, Manifest
 from store.shards import Shard, StoreContents, load_contents
 from store.views import create_views
 
@@ -167,17 +167,35 @@ class Store:
 
     def sql(self, query: str, params: Sequence[Any] | dict[str, Any] | None = None) -> pa.Table:
         """Run ``query`` over the views ``annotations`` / ``annotations_all``; the result as Arrow."""
+        return self.sql_reader(query, params).read_all()
+
+    def sql_reader(self, query: str, params: Sequence[Any] | dict[str, Any] | None = None,
+                   batch_size: int = 65536) -> pa.RecordBatchReader:
+        """Like :meth:`sql`, streamed in record batches (for exports larger than memory)."""
         try:
             rel = self.connection().sql(query, params=params)
-            return rel.to_arrow_table() if rel is not None else pa.table({})
-        except duckdb.IOException as exc:
+            if rel is None:  # a statement without a result
+                return pa.RecordBatchReader.from_batches(pa.schema([]), [])
+            reader = rel.to_arrow_reader(batch_size)
+        except duckdb.Error as exc:
+            raise self._query_error(exc) from exc
+
+        def batches() -> Iterable[pa.RecordBatch]:
+            try:
+                yield from reader
+            except (duckdb.Error, pa.ArrowException) as exc:
+                raise self._query_error(exc) from exc
+
+        return pa.RecordBatchReader.from_batches(reader.schema, batches())
+
+    def _query_error(self, exc: Exception) -> StoreError:
+        """A DuckDB failure as a StoreError (naming a shard that vanished, e.g. by compaction)."""
+        if isinstance(exc, (duckdb.IOException, pa.ArrowException)):
             missing = [s.file for s in self.shards if not s.path.exists()]
             if missing:
-                raise StoreError(f"{self.root}: shard {missing[0]} vanished since the store was opened "
-                                 "(compacted meanwhile?); open the store again") from exc
-            raise StoreError(f"query failed: {exc}") from exc
-        except duckdb.Error as exc:
-            raise StoreError(f"query failed: {exc}") from exc
+                return StoreError(f"{self.root}: shard {missing[0]} vanished since the store was opened "
+                                  "(compacted meanwhile?); open the store again")
+        return StoreError(f"query failed: {exc}")
 
     # -- annotation sets -----------------------------------------------------------------------------
     def annotation_sets(self) -> list[dict[str, Any]]:
@@ -323,7 +341,7 @@ def open_store(path: str | os.PathLike, *, skip_bad: bool = False) -> Store:
         raise StoreError(f"{root}: no such store (folder does not exist)")
     contents = load_contents(root, skip_bad=skip_bad)
     if contents is None:
-        raise StoreError(f"{root}: empty store (nothing was written yet)")
+        raise StoreError(f"{root}: no {MANIFEST_NAME} in it: not a realad store, or one nothing was written to yet")
     return Store(root, contents)
 
 

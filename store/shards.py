@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 
 from schemas import META_EMBEDDING_DIM, META_ENCODER_ID, META_SCHEMA_VERSION, SCHEMA_VERSION
 from store.errors import BadShardError, StoreError, StoreMismatchError
-from store.manifest import LOCK_NAME, MANIFEST_NAME, SHARD_DIR, Manifest, read_manifest
+from store.manifest import MANIFEST_NAME, SHARD_DIR, Manifest, read_manifest
 from store.writer import SET_INFO_COLUMNS, set_infos
 
 
@@ -131,11 +131,7 @@ def load_contents(root: str | os.PathLike, *, skip_bad: bool = False) -> StoreCo
         if not skip_bad:
             raise StoreError(f"{exc} (--skip-bad / skip_bad=True recovers the whole shards in {SHARD_DIR}/)") from exc
         return _recover(root, str(exc).split(": ", 1)[-1])
-    if manifest is None:
-        # A store whose first write crashed before its manifest existed holds only these: empty.
-        others = sorted(p.name for p in root.iterdir() if p.name not in (SHARD_DIR, LOCK_NAME)) if root.is_dir() else []
-        if others:
-            raise StoreError(f"{root}: not a realad store (no {MANIFEST_NAME}; holds {others[:5]})")
+    if manifest is None:  # nothing committed yet (or not a store: open_store says which)
         return None
     shards: list[Shard] = []
     skipped: list[str] = []

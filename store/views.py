@@ -2,7 +2,7 @@
 
 ``annotations_all``: every stored row, the list columns typed back to fixed-size arrays
 (``strategy_embedding FLOAT[D]``, ``command_onehot TINYINT[12]``, ``command_probs FLOAT[13]``)
-plus ``shard`` (file name) and ``shadowed`` (a newer row exists for its key and annotation set).
+plus ``shard`` (file name), ``shard_row`` (row number in the shard) and ``shadowed`` (a newer row exists for its key and annotation set).
 ``annotations``: the schema's columns of the rows that are not shadowed: one row per
 (key, annotation_set). Newest = greatest ``created_at``, then later shard in the manifest, then
 later row in the shard.
@@ -43,7 +43,7 @@ def create_views(con: duckdb.DuckDBPyConnection, paths: Sequence[str], files: Se
     cols = ", ".join(f"CAST(r.{c} AS {casts[c]}) AS {c}" if c in casts else f"r.{c}" for c in COLUMN_NAMES)
     con.execute(f"""
         CREATE OR REPLACE VIEW annotations_all AS
-        SELECT {cols}, s.shard AS shard,
+        SELECT {cols}, s.shard AS shard, r.file_row_number AS shard_row,
                row_number() OVER (PARTITION BY r.key, r.annotation_set
                                   ORDER BY r.created_at DESC, s._pos DESC, r.file_row_number DESC) > 1 AS shadowed
         FROM {source} AS r JOIN {_SHARDS_TABLE} AS s ON r.filename = s.filename

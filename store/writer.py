@@ -61,7 +61,8 @@ def parquet_options(schema: pa.Schema, rows_per_row_group: int) -> dict[str, Any
     }
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """sha256 of a file (recorded per shard in the manifest)."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -210,7 +211,7 @@ class StoreWriter:
         self._next_chunk += 1
         path = self.root / name
         entry = {"file": name, "rows": table.num_rows, "run_id": self.run_id, "chunk": chunk,
-                 "created_at": utc_now(), "size": path.stat().st_size, "sha256": _sha256(path), "sets": counts}
+                 "created_at": utc_now(), "size": path.stat().st_size, "sha256": file_sha256(path), "sets": counts}
         committed = False
         try:
             with locked(self.root):
