@@ -1,0 +1,200 @@
+"""Generation backends: one interface over the VLMs that write strategies and commands.
+
+A backend takes :class:`GenRequest` s (an image, a prompt, greedy or seeded sampling, optionally
+constrained to the 81 canonical command answers) and returns one answer string per request, in
+input order. Greedy requests are batched; seeded requests run one at a time after seeding the
+RNGs, so a regeneration reproduces whatever else was in the call.
+
+Backends (:data:`BACKENDS`):
+
+- ``hf``: any image-text-to-text model transformers supports natively (Qwen2-VL, Qwen2.5-VL,
+  Qwen3-VL, MiniCPM-V 4.x, ...), through ``AutoProcessor`` + ``AutoModelForImageTextToText`` and
+  the model's chat template. Supports constrained decoding.
+- ``minicpm-v2.5`` / ``qwen-vl-chat``: hub "remote code" models (the paper's MiniCPM-Llama3-V-2.5,
+  Qwen-VL-Chat v1) through their own ``model.chat``. They run code shipped with the weights, so
+  they refuse to start without ``trust_remote_code=True`` (the ``--trust-remote-code`` flag).
+
+Models are resolved by :func:`resolve_model`: ``"demo"`` (the bundled demo model), a local folder,
+or a hub id already in the local cache. Nothing is ever downloaded.
+"""
+from __future__ import annotations
+
+import abc
+import importlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Sequence
+
+from PIL import Image
+
+#: The folder of the bundled demo model (package data, built by ``annotate.demo_train``).
+DEMO_MODEL_DIR = Path(__file__).resolve().parent.parent / "demo_model"
+DEMO_MODEL_HINT = "build it with `python -m annotate.demo_train` (about 20 minutes on 2 CPU cores)"
+
+
+class BackendError(RuntimeError):
+    """A backend that cannot be built or cannot run a request; the message says what and why."""
+
+
+@dataclass
+class GenRequest:
+    """One generation: the frame's image, the prompt text and how to decode.
+
+    ``seed=None`` decodes greedily (batched); an int samples with that seed (run alone, so the
+    answer depends only on the request). ``constrained=True`` restricts the answer to the 81
+    canonical command answers. ``max_new_tokens=None`` uses the backend's default.
+    """
+
+    image: Image.Image
+    prompt: str
+    seed: int | None = None
+    constrained: bool = False
+    max_new_tokens: int | None = None
+
+
+@dataclass(frozen=True)
+class BackendOptions:
+    """Options every backend receives (see :func:`get_backend`)."""
+
+    trust_remote_code: bool = False
+    device: str = "cpu"
+    dtype: str = "auto"
+    attn_implementation: str | None = None
+    max_pixels: int | None = None
+    max_new_tokens: int = 256
+    batch_size: int = 8
+    temperature: float = 0.7
+    top_p: float = 0.9
+
+
+class Backend(abc.ABC):
+    """A loaded model that answers :class:`GenRequest` s.
+
+    ``name`` is the backend's registry name, ``model_id`` what the user asked for (``"demo"``, a
+    folder, a hub id) and ``model_path`` the folder it was loaded from. ``supports_constrained``
+    says whether ``GenRequest.constrained`` can be honoured; callers that need it check at start.
+    ``settings`` holds the resolved generation settings, for provenance records.
+    """
+
+    name: ClassVar[str]
+    supports_constrained: ClassVar[bool] = False
+    needs_remote_code: ClassVar[bool] = False
+
+    def __init__(self, model_id: str, model_path: Path, options: BackendOptions) -> None:
+        self.model_id = model_id
+        self.model_path = model_path
+        self.options = options
+        self.settings: dict[str, Any] = {
+            "backend": self.name,
+            "max_new_tokens": options.max_new_tokens,
+            "temperature": options.temperature,
+            "top_p": options.top_p,
+            "max_pixels": options.max_pixels,
+        }
+
+    @abc.abstractmethod
+    def generate(self, requests: Sequence[GenRequest]) -> list[str]:
+        """One answer per request, in the order of ``requests``."""
+
+    def _check_requests(self, requests: Sequence[GenRequest]) -> None:
+        """Reject malformed requests up front, naming the request (index) and the problem."""
+        for i, req in enumerate(requests):
+            if not isinstance(req, GenRequest):
+                raise TypeError(f"request {i}: expected GenRequest, got {type(req).__name__}")
+            if not isinstance(req.image, Image.Image):
+                raise TypeError(f"request {i}: image must be a PIL image, got {type(req.image).__name__}")
+            if not isinstance(req.prompt, str) or not req.prompt:
+                raise ValueError(f"request {i}: prompt must be a non-empty string")
+            if req.max_new_tokens is not None and req.max_new_tokens < 1:
+                raise ValueError(f"request {i}: max_new_tokens must be >= 1, got {req.max_new_tokens}")
+            if req.constrained and not self.supports_constrained:
+                raise BackendError(
+                    f"request {i}: constrained decoding is not supported by the {self.name!r} backend; "
+                    "use command mode 'free' or 'probs' with it, or the 'hf' backend"
+                )
+
+    def _max_new_tokens(self, req: GenRequest) -> int:
+        return req.max_new_tokens if req.max_new_tokens is not None else self.options.max_new_tokens
+
+
+#: Registry: backend name -> "module:Class" (imported on use, so unused backends cost nothing).
+BACKENDS: dict[str, str] = {
+    "hf": "annotate.backends.hf:HFBackend",
+    "minicpm-v2.5": "annotate.backends.remote:MiniCPMV25Backend",
+    "qwen-vl-chat": "annotate.backends.remote:QwenVLChatBackend",
+}
+
+
+def backend_class(name: str) -> type[Backend]:
+    """The class registered under ``name`` (clear error listing the known names)."""
+    if name not in BACKENDS:
+        raise BackendError(f"unknown backend {name!r}; known: {', '.join(BACKENDS)}")
+    module, cls = BACKENDS[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def resolve_model(model: str | os.PathLike) -> Path:
+    """The local folder holding ``model``; never downloads.
+
+    ``"demo"`` is the bundled demo model; an existing folder is used as is; anything else is a hub
+    id looked up in the local Hugging Face cache only (``local_files_only``).
+    """
+    s = str(model)
+    if s == "demo":
+        if not (DEMO_MODEL_DIR / "config.json").is_file():
+            raise BackendError(f"demo model not found at {DEMO_MODEL_DIR}; {DEMO_MODEL_HINT}")
+        return DEMO_MODEL_DIR
+    path = Path(s).expanduser()
+    if path.is_dir():
+        if not (path / "config.json").is_file():
+            raise BackendError(f"model folder {path} has no config.json; is it a transformers model folder?")
+        return path.resolve()
+    if path.exists():
+        raise BackendError(f"model path {path} is a file; expected a model folder or a hub id")
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HFValidationError, LocalEntryNotFoundError
+
+    try:
+        return Path(snapshot_download(s, local_files_only=True))
+    except HFValidationError:
+        raise BackendError(f"model {s!r} is not a folder and not a valid hub id") from None
+    except (LocalEntryNotFoundError, FileNotFoundError, OSError):
+        raise BackendError(
+            f"model {s!r} is neither a local folder nor in the local Hugging Face cache "
+            f"({os.environ.get('HF_HUB_CACHE') or os.environ.get('HF_HOME') or '~/.cache/huggingface'}); "
+            f"nothing is downloaded at run time: fetch it beforehand (`hf download {s}`) or pass its folder"
+        ) from None
+
+
+def get_backend(name: str, model: str | os.PathLike, **options: Any) -> Backend:
+    """Load ``model`` with backend ``name``; ``options`` are the fields of :class:`BackendOptions`."""
+    cls = backend_class(name)
+    known = BackendOptions.__dataclass_fields__
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise BackendError(f"unknown backend option(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    opts = BackendOptions(**options)
+    if cls.needs_remote_code and not opts.trust_remote_code:
+        raise BackendError(
+            f"backend {name!r} runs the model's own Python code (hub remote code); refusing without "
+            "trust_remote_code=True (CLI: --trust-remote-code). Only pass it for model folders you trust."
+        )
+    if opts.batch_size < 1:
+        raise BackendError(f"batch_size must be >= 1, got {opts.batch_size}")
+    if opts.max_new_tokens < 1:
+        raise BackendError(f"max_new_tokens must be >= 1, got {opts.max_new_tokens}")
+    return cls(str(model), resolve_model(model), opts)
+
+
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "BackendError",
+    "BackendOptions",
+    "DEMO_MODEL_DIR",
+    "GenRequest",
+    "backend_class",
+    "get_backend",
+    "resolve_model",
+]

@@ -1,0 +1,84 @@
+"""Answer logic shared by the stand-in models (copied into each stand-in folder).
+
+A linear layer maps the image's mean RGB colour to scores over candidate answers: the 81
+canonical command answers for a command prompt, a few strategy sentences otherwise. Greedy takes
+the argmax; sampling draws from softmax(scores / temperature) restricted to top-p, using torch's
+global RNG, so ``torch.manual_seed`` makes it reproducible and different seeds vary the answer.
+"""
+import itertools
+
+import numpy as np
+
+import torch
+from torch import nn
+from transformers import PreTrainedModel
+
+_OPTIONS = (
+    ("Direction Control", ("LEFT_TURN", "RIGHT_TURN", "CONTINUE_STRAIGHT")),
+    ("Lane Management", ("KEEP_LANE", "CHANGE_LANE_LEFT", "CHANGE_LANE_RIGHT")),
+    ("Speed Control", ("ACCELERATE", "DECELERATE", "MAINTAIN_SPEED")),
+    ("Emergency Control", ("EMERGENCY_BRAKE", "PARK", "NO_ACTION")),
+)
+COMMANDS = tuple(
+    "\n".join(f"{label}: {opt}" for (label, _), opt in zip(_OPTIONS, combo))
+    for combo in itertools.product(*(opts for _, opts in _OPTIONS))
+)
+STRATEGIES = (
+    "The road ahead is clear; keep the lane and maintain speed.",
+    "Vehicles are slowing in front; decelerate and keep a safe gap.",
+    "A turn is coming up; slow down and prepare to turn left.",
+    "Pedestrians are near the crossing; be ready to brake.",
+    "The lane to the right is free; change lane right to pass.",
+)
+N_ANSWERS = len(COMMANDS) + len(STRATEGIES)
+
+
+def is_command_prompt(prompt: str) -> bool:
+    return "Direction Control" in prompt
+
+
+def mean_colour(image) -> torch.Tensor:
+    """Mean RGB of a PIL image, in [0, 1]."""
+    rgb = image.convert("RGB").resize((16, 16))
+    return torch.from_numpy(np.asarray(rgb, dtype=np.float32).reshape(-1, 3).mean(0) / 255.0)
+
+
+class AnswerHead(nn.Module):
+    """Scores over every candidate answer from a 3-d colour feature."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.proj = nn.Linear(3, N_ANSWERS)
+
+    def answer(self, colour: torch.Tensor, prompt: str, *, do_sample: bool, temperature: float, top_p: float) -> str:
+        scores = self.proj(colour.to(self.proj.weight.dtype)).float()
+        if is_command_prompt(prompt):
+            scores, answers = scores[: len(COMMANDS)], COMMANDS
+        else:
+            scores, answers = scores[len(COMMANDS) :], STRATEGIES
+        if not do_sample:
+            return answers[int(scores.argmax())]
+        probs = torch.softmax(scores / max(temperature, 1e-5), dim=-1)
+        order = torch.argsort(probs, descending=True)
+        keep = torch.cumsum(probs[order], 0) - probs[order] < top_p
+        kept = order[keep]
+        pick = kept[torch.multinomial(probs[kept] / probs[kept].sum(), 1)]
+        return answers[int(pick)]
+
+
+def truncate(text: str, tokenizer, max_new_tokens: int) -> str:
+    """Cut ``text`` to ``max_new_tokens`` tokens, as generation would."""
+    ids = tokenizer(text, add_special_tokens=False)["input_ids"][:max_new_tokens]
+    return tokenizer.decode(ids, skip_special_tokens=True)
+
+
+class StandInModel(PreTrainedModel):
+    """Base of the stand-in models: an :class:`AnswerHead` and nothing else (subclasses set config_class)."""
+
+    base_model_prefix = "standin"
+    _no_split_modules = []
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.head = AnswerHead()
+        self.post_init()
