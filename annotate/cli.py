@@ -40,6 +40,17 @@ def prompts_cmd(
         raise typer.Exit(2)
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean "this run cannot go ahead as asked": reported in one line, exit 2."""
+    from annotate.backends import BackendError
+    from annotate.encoder import EncoderError
+    from annotate.engine import AnnotateError
+    from annotate.sources import SourceError
+    from store.errors import StoreError
+
+    return (AnnotateError, BackendError, EncoderError, SourceError, StoreError, ValueError, OSError)
+
+
 @app.command("annotate")
 def annotate_cmd(
     root: str = typer.Argument(..., help="Dataset root (nuScenes root, Bench2Drive root, image folder, or manifest file)."),
@@ -78,7 +89,7 @@ def annotate_cmd(
     """Annotate the front frames of a dataset with driving strategies and commands, into a store."""
     from dataclasses import asdict
 
-    from annotate.engine import AnnotateConfig, AnnotateError, parse_shard, run_annotate
+    from annotate.engine import AnnotateConfig, parse_shard, run_annotate
 
     try:
         source_options = {k: v for k, v in {"version": version, "split": split}.items() if v is not None}
@@ -94,7 +105,7 @@ def annotate_cmd(
             image_workers=image_workers, strict=strict, progress=not quiet, trust_remote_code=trust_remote_code,
         )
         summary = run_annotate(cfg)
-    except (AnnotateError, ValueError, OSError) as exc:
+    except _user_errors() as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     if json_summary:

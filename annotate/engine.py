@@ -248,6 +248,11 @@ class _Runner:
         return strat, cmd
 
 
+def annotation_set_for(cfg: AnnotateConfig, encoder_id: str) -> str:
+    """The annotation set a run of ``cfg`` writes (what resume matches stored rows against)."""
+    return _annotation_set(cfg, _Prompts(cfg), encoder_id)
+
+
 def _annotation_set(cfg: AnnotateConfig, pr: _Prompts, encoder_id: str) -> str:
     return schemas.annotation_set_id(model_id=cfg.model, strategy_prompt_sha256=pr.strategy.sha256,
                                      command_prompt_sha256=pr.command.sha256, command_mode=cfg.command_mode,
@@ -331,15 +336,22 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None) -> RunSumma
         summary.elapsed_s = time.monotonic() - t0
         return summary
 
+    if not cfg.progress:  # quiet runs (cluster logs, tests): no weight-loading bars either
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()
     if encoder is None:
         try:
             encoder = load_encoder(cfg.encoder, device=_encoder_device(cfg))
         except EncoderError as exc:
             raise AnnotateError(str(exc)) from exc
+    # the store refuses another encoder or embedding size here, before any VLM is loaded
+    writer = StoreWriter(cfg.store, embedding_dim=encoder.dim, encoder_id=encoder.id, run_id=run_id)
     if backend is None:
         backend = get_backend(cfg.backend, cfg.model, trust_remote_code=cfg.trust_remote_code,
                               batch_size=cfg.batch_size, **cfg.backend_options)
-    writer = StoreWriter(cfg.store, embedding_dim=encoder.dim, encoder_id=encoder.id, run_id=run_id)
+    if cfg.command_mode == "constrained" and not backend.supports_constrained:
+        raise AnnotateError(f"backend {cfg.backend!r} cannot constrain decoding; use --command-mode free or probs")
     base = _row_base(cfg, pr, set_id, encoder.id, run_id)
     runner = _Runner(cfg, backend, pr, summary)
     progress = Progress(len(frames), enabled=cfg.progress)
@@ -421,5 +433,5 @@ def _count(row: dict, s: RunSummary) -> None:
     s.invalid_final += (not sv) or (not cv)
 
 
-__all__ = ["AnnotateConfig", "RunSummary", "AnnotateError", "run_annotate", "shard_of", "parse_shard",
+__all__ = ["AnnotateConfig", "RunSummary", "AnnotateError", "run_annotate", "annotation_set_for", "shard_of", "parse_shard",
            "derive_seed", "new_run_id", "COMMAND_MODES"]

@@ -74,7 +74,7 @@ COLUMNS: tuple[Column, ...] = (
     Column("command_valid", _t(pa.bool_()), False, "Whether the command answer passed validation (`parse_command`, or `parse_command_probs` in probs mode)."),
     Column("command_error", _t(pa.string()), True, "Why the last command answer was invalid; null when valid."),
     Column("command_onehot", _t(pa.list_(pa.int8(), ONEHOT_SIZE)), True,
-           "int8[12] one-hot in `schemas.ONEHOT_SLOTS` order (direction, lane, speed, emergency); argmax in probs mode (STOP maps to no slot: see docs); null when invalid."),
+           "int8[12] one-hot in `schemas.ONEHOT_SLOTS` order (direction, lane, speed, emergency); in probs mode the argmax (speed over its three one-hot options, STOP excluded); null when invalid."),
     Column("command_probs", _t(pa.list_(pa.float32(), PROB_SIZE)), True,
            "float32[13] probabilities in `schemas.PROB_SLOTS` order (speed has STOP); probs mode only."),
     # attempts and raw answers: nothing is lost
@@ -183,3 +183,23 @@ def rows_to_table(rows: Iterable[Mapping[str, Any]], embedding_dim: int, encoder
             except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError) as exc:
                 raise ValueError(f"column {name!r}: {exc}") from exc
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _type_name(t: pa.DataType) -> str:
+    if pa.types.is_dictionary(t):
+        return f"string (dictionary, {t.index_type} indices)"
+    if pa.types.is_fixed_size_list(t):
+        return f"{t.value_type}[{t.list_size}]"
+    if pa.types.is_list(t):
+        return f"list<{t.value_type}>"
+    return str(t)
+
+
+def columns_markdown(embedding_dim_name: str = "D") -> str:
+    """The README's table of columns, rendered from :data:`COLUMNS` (a test keeps them equal)."""
+    lines = ["| column | type | null | meaning |", "| --- | --- | --- | --- |"]
+    for c in COLUMNS:
+        t = c.type(384)
+        name = _type_name(t).replace("[384]", f"[{embedding_dim_name}]")
+        lines.append(f"| `{c.name}` | {name} | {'yes' if c.nullable else 'no'} | {c.doc} |")
+    return "\n".join(lines)
