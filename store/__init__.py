@@ -8,7 +8,7 @@ Public API (see the modules for details):
 - errors (``store.errors``): :class:`StoreError` and its subclasses.
 """
 from store.atomic import atomic_write_bytes, atomic_write_parquet
-from store.compact import compact
+from store.compaction import compact
 from store.errors import (
     AnnotationSetError,
     BadShardError,

@@ -20,7 +20,7 @@ import typer
 
 from schemas import CATEGORIES, OPTIONS, annotation_schema
 from store.atomic import atomic_write_with
-from store.compact import compact
+from store.compaction import compact
 from store.errors import StoreError
 from store.manifest import SHARD_DIR
 from store.reader import Store, open_store

@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from schemas import CATEGORIES, ONEHOT_SIZE, OPTIONS, PROB_SIZE
+from schemas import CATEGORIES, ONEHOT_SIZE, PROB_SIZE
 from store.errors import AnnotationSetError, MissingKeysError, StoreError
 from store.keyindex import KeyIndex, arrow_to_fixed, key_width
 from store.manifest import MANIFEST_NAME, Manifest
