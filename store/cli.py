@@ -285,6 +285,7 @@ def store_stats(st: Store, *, top: int = 10) -> dict[str, Any]:
             " UNION ALL SELECT 'strategy', strategy_error FROM annotations WHERE annotation_set = $s AND NOT strategy_valid"
             " UNION ALL SELECT 'command', command_error FROM annotations WHERE annotation_set = $s AND NOT command_valid"
             f") GROUP BY 1, 2 ORDER BY count DESC, kind, message LIMIT {int(top)}", p)
+        info = {**info, "stored_rows": info.pop("rows")}  # shadowed rows included; "rows" below are current
         sets.append({**info, **rates, "attempts": attempts, "commands": commands, "failures": failures})
     listed = {s.path.name for s in st.shards}
     folder = Path(st.root) / SHARD_DIR
