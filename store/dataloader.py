@@ -100,6 +100,9 @@ def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *
         looked = store.lookup(list(keys), columns=numeric, missing=missing, annotation_set=annotation_set)
         if "strategy_text" in columns:
             texts = lookup_strategy_text(store, keys, annotation_set)
+    # the store's decoded Parquet pages would otherwise stay resident in Arrow's memory pool
+    # (measured here with mimalloc: 4.5x the arrays' size instead of 1.3x)
+    pa.default_memory_pool().release_unused()
     out: dict[str, np.ndarray] = {"present": looked["present"]}
     for name in columns:
         if name == "strategy_text":

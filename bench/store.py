@@ -1,0 +1,306 @@
+"""Benchmark: the feature store at planner scale, each figure against a bare baseline in the same run.
+
+    python bench/store.py [--quick]        (or: python -m bench.store [--quick])
+
+Synthetic annotation rows (nuScenes-like 32-hex keys, ~250-character strategies, unit-norm float32
+embeddings): 2,000,000 rows x 384-d, or 100,000 with ``--quick``. Each phase runs in a fresh
+subprocess so its resident memory is its own.
+
+1. write: ``StoreWriter.write`` of 100k-row chunks vs ``pyarrow.parquet.write_table`` of the same
+   chunks (defaults), and vs ``write_table`` with the writer's own Parquet options (so the cost of
+   the encoding and of the writer's bookkeeping can be told apart). Target >= 0.8x the bare rate.
+2. open: ``open_store`` + first ``lookup`` of 256 keys (the point a dataloader can serve); seconds
+   and the RSS increase vs the size of the arrays a lookup serves. Targets < 10 s, < 1.5x.
+3. lookup: random batches of 256 keys, ``Store.lookup`` (default columns) vs numpy fancy indexing of
+   the same stored arrays with precomputed rows. Targets >= 0.5x and >= 500,000 samples/s.
+4. nearest: ``MemoryBuffer.nearest`` top-1 over 1,000,000 x 256 features (100k with ``--quick``),
+   one query and a batch of 64, vs a bare numpy matmul + argmax on the same normalised matrix and
+   vs faiss ``IndexFlatIP`` when faiss is installed. Target <= 1.2x the bare time. Approximate
+   indexes (IVF; HNSW in quick mode, its build is slow on 2 cores) report recall@1 vs exact.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+if __name__ == "__main__" and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)  # run as `python bench/store.py`: this file must not shadow the `store` package
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from schemas import ALL_COMBINATIONS, CATEGORIES, OPTIONS, annotation_schema, format_command, onehot
+from store import StoreWriter, open_store
+from store.memory import MemoryBuffer, add_features, normalise_rows
+from store.writer import parquet_options
+
+ENCODER = "sentence-transformers/all-MiniLM-L6-v2"
+CHUNK = 100_000
+BATCH = 256
+_KEY_MUL, _KEY_MASK = 0x9E3779B97F4A7C15F39CC0605CEDC835, 2**128 - 1  # key i = 32 hex digits of i * odd constant
+FEATURE_DIM = 256
+_WORDS = ("slow down yield pedestrian crossing ahead keep lane maintain safe distance from the vehicle in front "
+          "prepare to stop at the red light turn left at the intersection watch the cyclist on the right").split()
+
+
+def rss_mb() -> tuple[float, float]:
+    """(current, peak) resident set size of this process in MB, from /proc/self/status."""
+    vals = {}
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                vals[line.split(":")[0]] = int(line.split()[1]) / 1024
+    return vals["VmRSS"], vals["VmHWM"]
+
+
+def synthetic_table(start: int, n: int, dim: int, seed: int = 0) -> pa.Table:
+    """Rows ``start .. start+n`` of the annotation schema, built column-wise (2% invalid)."""
+    rng = np.random.default_rng(seed + start)
+    schema = annotation_schema(dim, ENCODER)
+    keys = pa.array(frame_keys(start, n))
+    invalid = rng.random(n) < 0.02
+    valid_arr = pa.array(~invalid)
+    texts = pa.array([" ".join(rng.choice(_WORDS, 40)).capitalize() + "." for _ in range(64)])
+    strategy = texts.take(pa.array(rng.integers(0, 64, n)))
+    combo = rng.integers(0, len(ALL_COMBINATIONS), n)
+    combos = ALL_COMBINATIONS
+    emb = rng.standard_normal((n, dim), dtype=np.float32)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    onehots = np.stack([onehot(c) for c in combos])[combo]
+    commands = pa.array([format_command(c) for c in combos]).take(pa.array(combo))
+    none = pa.nulls(n)
+    ones = pa.array(np.ones(n, dtype=np.int16))
+    step = pa.array(np.arange(n + 1, dtype=np.int32))
+    mask = pa.array(invalid)
+
+    def dict_col(field, values, idx=None):
+        idx = np.zeros(n, dtype=field.type.index_type.to_pandas_dtype()) if idx is None else idx
+        return pa.DictionaryArray.from_arrays(pa.array(idx, type=field.type.index_type), pa.array(values))
+
+    def fixed(mat, width):
+        return pa.FixedSizeListArray.from_arrays(pa.array(mat.reshape(-1)), width, mask=mask)
+
+    cols = {
+        "key": keys, "source": ["nuscenes"], "image_path": pc.binary_join_element_wise("/data/nuscenes/samples/CAM_FRONT/", keys, ".jpg", ""),
+        "meta": none, "annotation_set": ["0123456789abcdef"], "model_id": ["openbmb/MiniCPM-Llama3-V-2_5"],
+        "backend": ["minicpm-v2.5"], "command_mode": ["free"], "strategy_prompt_id": ["paper_strategy"],
+        "strategy_prompt_sha256": ["s" * 64], "command_prompt_id": ["paper_command"], "command_prompt_sha256": ["c" * 64],
+        "encoder_id": [ENCODER], "strategy_text": pc.if_else(valid_arr, strategy, pa.nulls(n, pa.string())),
+        "strategy_valid": valid_arr, "strategy_error": pc.if_else(valid_arr, pa.nulls(n, pa.string()), pa.scalar("empty answer")),
+        "strategy_embedding": fixed(emb, dim),
+        "command_valid": valid_arr, "command_error": pc.if_else(valid_arr, pa.nulls(n, pa.string()), pa.scalar("no Direction Control line")),
+        "command_onehot": fixed(onehots, 12), "command_probs": none,
+        "strategy_attempts": ones, "command_attempts": ones,
+        "strategy_raw": pa.ListArray.from_arrays(step, pc.if_else(valid_arr, strategy, pa.scalar(""))),
+        "command_raw": pa.ListArray.from_arrays(step, commands),
+        "strategy_seeds": pa.ListArray.from_arrays(step, pa.nulls(n, pa.int64())),
+        "command_seeds": pa.ListArray.from_arrays(step, pa.nulls(n, pa.int64())),
+        "error": none, "run_id": ["bench"], "created_at": pa.array(np.full(n, 1_760_000_000_000_000 + start), pa.timestamp("us", tz="UTC")),
+    }
+    for cat in CATEGORIES:
+        idx = np.array([OPTIONS[cat].index(c[cat]) for c in combos], dtype=np.int8)[combo]
+        cols[cat] = dict_col(schema.field(cat), list(OPTIONS[cat]), idx)
+    arrays = []
+    for field in schema:
+        v = cols[field.name]
+        if isinstance(v, list):
+            v = dict_col(field, v)
+        elif pa.types.is_dictionary(field.type) and not isinstance(v, pa.DictionaryArray):
+            v = v.cast(field.type)
+        elif v.type != field.type:
+            v = v.cast(field.type)
+        if field.name in CATEGORIES:
+            v = pc.if_else(valid_arr, v, pa.nulls(n, field.type)) if invalid.any() else v
+        arrays.append(v)
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def frame_keys(start: int, n: int) -> list[str]:
+    """nuScenes-like sample tokens (32 hex digits) of rows ``start .. start+n``."""
+    return [f"{(i * _KEY_MUL) & _KEY_MASK:032x}" for i in range(start, start + n)]
+
+
+def timed(fn, repeat: int = 1) -> float:
+    """Best wall time of ``repeat`` calls."""
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+# -- phases (each in its own process) ---------------------------------------------------------------
+
+
+def phase_write(work: Path, rows: int, dim: int) -> dict:
+    chunks = [synthetic_table(s, min(CHUNK, rows - s), dim) for s in range(0, rows, CHUNK)]
+    nbytes = sum(c.nbytes for c in chunks)
+    opts = parquet_options(chunks[0].schema, 65536)
+    bare_dir, opts_dir = work / "bare", work / "bare-opts"
+    bare_dir.mkdir()
+    opts_dir.mkdir()
+    t_bare = timed(lambda: [pq.write_table(c, bare_dir / f"{i}.parquet") for i, c in enumerate(chunks)])
+    t_opts = timed(lambda: [pq.write_table(c, opts_dir / f"{i}.parquet", **opts) for i, c in enumerate(chunks)])
+    writer = StoreWriter(work / "store", embedding_dim=dim, encoder_id=ENCODER, run_id="bench")
+    t_ours = timed(lambda: [writer.write(c) for c in chunks])
+    size = sum(p.stat().st_size for p in (work / "store").rglob("*.parquet"))
+    return {"rows": rows, "table_mb": nbytes / 2**20, "store_mb": size / 2**20,
+            "t_bare": t_bare, "t_bare_opts": t_opts, "t_ours": t_ours}
+
+
+def phase_open(work: Path, rows: int, dim: int, batches: int) -> dict:
+    keys = frame_keys(0, rows)
+    rng = np.random.default_rng(1)
+    queries = [[keys[j] for j in rng.integers(0, rows, BATCH)] for _ in range(batches)]
+    rows_idx = [rng.integers(0, rows, BATCH) for _ in range(batches)]
+    rss0, _ = rss_mb()
+    t0 = time.perf_counter()
+    st = open_store(work / "store")
+    t_open = time.perf_counter() - t0
+    first = st.lookup(queries[0])
+    t_ready = time.perf_counter() - t0
+    rss1, peak = rss_mb()
+    arrays_mb = rows * (4 * dim + 12 + 2) / 2**20  # embedding, one-hot, two flags: what lookup serves
+    assert first["present"].all()
+    t_ours = timed(lambda: [st.lookup(q) for q in queries], repeat=3)
+    sid = st.resolve_set(None)
+    stored = {c: st._arrays(sid).array(c, dim) for c in ("strategy_embedding", "command_onehot", "strategy_valid", "command_valid")}
+    t_np = timed(lambda: [{c: a[r] for c, a in stored.items()} for r in rows_idx], repeat=3)
+    # where lookup's time goes (for the report): the key index alone
+    index = st._arrays(sid).index()
+    t_find = timed(lambda: [index.find(q) for q in queries], repeat=3)
+    return {"t_open": t_open, "t_ready": t_ready, "rss_delta_mb": rss1 - rss0, "peak_mb": peak, "arrays_mb": arrays_mb,
+            "samples": batches * BATCH, "t_lookup": t_ours, "t_numpy": t_np, "t_find": t_find}
+
+
+def phase_nearest(work: Path, n: int, quick: bool) -> dict:
+    rng = np.random.default_rng(2)
+    keys = frame_keys(0, n)
+    centres = rng.standard_normal((1000, FEATURE_DIM), dtype=np.float32)
+    feats = centres[rng.integers(0, 1000, n)] + 0.5 * rng.standard_normal((n, FEATURE_DIM), dtype=np.float32)
+    t_add = timed(lambda: add_features(work / "store", keys, feats, feature_set="bench"))
+    queries = feats[rng.integers(0, n, 64)] + 0.3 * rng.standard_normal((64, FEATURE_DIM), dtype=np.float32)
+    del feats
+    t0 = time.perf_counter()
+    buf = MemoryBuffer.open(work / "store", feature_set="bench")
+    t_mopen = time.perf_counter() - t0
+    m = buf.matrix  # the same normalised float32 matrix for the bare baseline
+    qn = normalise_rows(queries)
+    out = {"n": n, "t_add": t_add, "t_mopen": t_mopen}
+    out["ours_1"] = timed(lambda: [buf.nearest(q) for q in queries[:16]], repeat=3) / 16
+    out["bare_1"] = timed(lambda: [int(np.argmax(m @ q)) for q in qn[:16]], repeat=3) / 16
+    out["ours_64"] = timed(lambda: buf.nearest(queries), repeat=3)
+    out["bare_64"] = timed(lambda: np.argmax(qn @ m.T, axis=1), repeat=3)
+    exact = buf.nearest(queries)
+    assert (exact.rows[:, 0] == np.argmax(qn @ m.T, axis=1)).mean() > 0.99
+    try:
+        import faiss
+    except ImportError:
+        return out
+    idx = faiss.IndexFlatIP(FEATURE_DIM)
+    idx.add(m)
+    out["faiss_1"] = timed(lambda: [idx.search(q[None], 1) for q in qn[:16]], repeat=3) / 16
+    out["faiss_64"] = timed(lambda: idx.search(qn, 1), repeat=3)
+    del idx
+    kinds = {"faiss-ivf": {"nlist": int(np.sqrt(n)), "nprobe": 16}}
+    if quick:
+        kinds["faiss-hnsw"] = {"hnsw_m": 32, "ef_search": 64}
+    for kind, opts in kinds.items():
+        t0 = time.perf_counter()
+        approx = MemoryBuffer(buf.keys, buf.matrix, buf.annotations, feature_set="bench", index=kind, index_options=opts)
+        build = time.perf_counter() - t0
+        out[kind] = {"build_s": build, "recall1": approx.recall(sample=256, k=1, noise=0.3),
+                     "ms_64": 1000 * timed(lambda: approx.nearest(queries), repeat=3), "opts": opts}
+        del approx
+    return out
+
+
+# -- orchestration --------------------------------------------------------------------------------------
+
+
+def run_phase(name: str, work: Path, args: argparse.Namespace) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--phase", name, "--work", str(work)] + (["--quick"] if args.quick else [])
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"phase {name} failed:\n{res.stderr[-4000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"
+
+
+def report(w: dict, o: dict, nb: dict, dim: int) -> None:
+    rows = w["rows"]
+    lines = []
+
+    def line(metric, ours, base, ratio, target, ok):
+        lines.append(f"{metric:<42}{ours:>16}{base:>16}{ratio:>9}{target:>14}  {verdict(ok) if ok is not None else '':<4}")
+
+    r_write = w["t_bare"] / w["t_ours"]
+    line(f"write rows/s ({rows:,} x {dim}-d)", f"{rows / w['t_ours']:,.0f}", f"{rows / w['t_bare']:,.0f}", f"{r_write:.2f}x", ">= 0.8x", r_write >= 0.8)
+    line("  vs write_table with writer's options", f"{rows / w['t_ours']:,.0f}", f"{rows / w['t_bare_opts']:,.0f}",
+         f"{w['t_bare_opts'] / w['t_ours']:.2f}x", "(info)", None)
+    line("open-to-ready (open + first lookup), s", f"{o['t_ready']:.2f}", "-", "-", "< 10 s", o["t_ready"] < 10)
+    r_mem = o["rss_delta_mb"] / o["arrays_mb"]
+    line("RSS increase / served arrays, MB", f"{o['rss_delta_mb']:,.0f}", f"{o['arrays_mb']:,.0f}", f"{r_mem:.2f}x", "< 1.5x", r_mem < 1.5)
+    ours_sps, np_sps = o["samples"] / o["t_lookup"], o["samples"] / o["t_numpy"]
+    line(f"lookup samples/s (batches of {BATCH})", f"{ours_sps:,.0f}", f"{np_sps:,.0f}", f"{ours_sps / np_sps:.2f}x",
+         ">=0.5x,>=500k", ours_sps / np_sps >= 0.5 and ours_sps >= 500_000)
+    line("  of which key index find(), samples/s", f"{o['samples'] / o['t_find']:,.0f}", "-", "-", "(info)", None)
+    n = nb["n"]
+    for tag, label in (("1", "1 query"), ("64", "batch of 64")):
+        r = nb[f"ours_{tag}"] / nb[f"bare_{tag}"]
+        line(f"nearest top-1 {n:,}x{FEATURE_DIM}, {label}, ms", f"{1000 * nb[f'ours_{tag}']:.2f}", f"{1000 * nb[f'bare_{tag}']:.2f}",
+             f"{r:.2f}x", "<= 1.2x", r <= 1.2)
+        if f"faiss_{tag}" in nb:
+            line(f"  vs faiss IndexFlatIP, {label}, ms", f"{1000 * nb[f'ours_{tag}']:.2f}", f"{1000 * nb[f'faiss_{tag}']:.2f}",
+                 f"{nb[f'ours_{tag}'] / nb[f'faiss_{tag}']:.2f}x", "(info)", None)
+    print(f"{'metric':<42}{'ours':>16}{'baseline':>16}{'ratio':>9}{'target':>14}  result")
+    print("\n".join(lines))
+    print(f"\nwrite: table {w['table_mb']:,.0f} MB in memory -> store {w['store_mb']:,.0f} MB on disk; "
+          f"bare {w['t_bare']:.2f} s, bare+writer options {w['t_bare_opts']:.2f} s, StoreWriter {w['t_ours']:.2f} s")
+    print(f"open: open_store {o['t_open']:.2f} s, ready {o['t_ready']:.2f} s, peak RSS {o['peak_mb']:,.0f} MB")
+    print(f"memory buffer: add_features {nb['t_add']:.2f} s, MemoryBuffer.open {nb['t_mopen']:.2f} s")
+    for kind in ("faiss-ivf", "faiss-hnsw"):
+        if kind in nb:
+            k = nb[kind]
+            print(f"{kind} {k['opts']}: build {k['build_s']:.1f} s, recall@1 vs exact {k['recall1']:.3f}, batch of 64 {k['ms_64']:.2f} ms")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="100k rows and 100k features instead of 2M and 1M")
+    ap.add_argument("--phase", choices=["write", "open", "nearest"], help=argparse.SUPPRESS)
+    ap.add_argument("--work", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    rows, dim = (100_000, 384) if args.quick else (2_000_000, 384)
+    if args.phase:
+        if args.phase == "write":
+            res = phase_write(args.work, rows, dim)
+        elif args.phase == "open":
+            res = phase_open(args.work, rows, dim, batches=200 if args.quick else 1000)
+        else:
+            res = phase_nearest(args.work, 100_000 if args.quick else 1_000_000, args.quick)
+        print(json.dumps(res))
+        return
+    with tempfile.TemporaryDirectory(prefix="realad-bench-store-") as tmp:
+        work = Path(tmp)
+        print(f"{'quick' if args.quick else 'full'} mode: {rows:,} rows x {dim}-d, {os.cpu_count()} CPUs", flush=True)
+        w = run_phase("write", work, args)
+        o = run_phase("open", work, args)
+        nb = run_phase("nearest", work, args)
+        report(w, o, nb, dim)
+
+
+if __name__ == "__main__":
+    main()
