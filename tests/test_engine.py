@@ -233,3 +233,59 @@ def test_sigkill_then_rerun_annotates_every_frame_exactly_once(tmp_path, tiny_mo
     assert len({r["run_id"] for r in rows}) == 2
     assert all(len(r["strategy_raw"]) == r["strategy_attempts"] == 2 for r in rows)
     assert np.all([r["error"] is None for r in rows])
+
+
+@pytest.fixture(scope="module")
+def minicpm_standin(tmp_path_factory):
+    from standins import write_minicpm_v25_standin
+
+    return str(write_minicpm_v25_standin(tmp_path_factory.mktemp("standin") / "minicpm", seed=1))
+
+
+def test_regenerate_until_valid_with_remote_code_standin(tmp_path, minicpm_standin, encoder):
+    """The stand-in (MiniCPM-V 2.5's chat API, loaded through trust_remote_code) answers some frames
+    off-template when greedy; seeded resampling must find the valid answers and keep the rest."""
+    from annotate import parse
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    for i in range(24):
+        Image.new("RGB", (48, 48), ((i * 37) % 256, (i * 91) % 256, (i * 53) % 256)).save(root / f"f{i:02d}.png")
+    cfg = _cfg(root, tmp_path / "store", minicpm_standin, backend="minicpm-v2.5", trust_remote_code=True,
+               max_attempts=5, backend_options={"device": "cpu"})
+    s = run_annotate(cfg, encoder=encoder)
+    rows = _rows(cfg.store)
+    assert len(rows) == 24 and s.processed == 24
+    first_try = [r for r in rows if r["strategy_valid"] and r["strategy_attempts"] == 1]
+    regenerated = [r for r in rows if r["strategy_valid"] and r["strategy_attempts"] > 1]
+    assert first_try and regenerated, "the fixture must cover both paths"
+    for r in rows:
+        results = [parse.parse_strategy(a) for a in r["strategy_raw"]]
+        assert len(results) == r["strategy_attempts"] == len(r["strategy_seeds"])
+        assert not any(x.ok for x in results[:-1])  # regeneration stops at the first valid answer
+        assert r["strategy_valid"] == results[-1].ok
+        if r["strategy_valid"]:
+            assert r["strategy_text"] == results[-1].text and r["strategy_error"] is None
+            emb = np.asarray(r["strategy_embedding"], dtype=np.float32)
+            np.testing.assert_allclose(emb, encoder.encode([r["strategy_text"]])[0], atol=1e-5)
+        else:
+            assert r["strategy_attempts"] == 5 and r["strategy_embedding"] is None
+        assert r["command_valid"] and r["command_attempts"] == 1  # the stand-in's commands are canonical
+    assert s.strategy_valid_first_try == len(first_try)
+    assert s.regenerations == sum(r["strategy_attempts"] - 1 + r["command_attempts"] - 1 for r in rows)
+    # lookup through the store gives the planner the same embeddings
+    with store.open_store(cfg.store) as st:
+        got = st.lookup([r["key"] for r in regenerated])
+    np.testing.assert_allclose(got["strategy_embedding"], np.stack([r["strategy_embedding"] for r in regenerated]),
+                               atol=1e-6)
+
+
+def test_remote_code_backend_needs_the_flag_and_cannot_constrain(tmp_path, images, minicpm_standin, encoder):
+    from annotate.backends import BackendError
+
+    with pytest.raises(BackendError, match="--trust-remote-code"):
+        run_annotate(_cfg(images, tmp_path / "s", minicpm_standin, backend="minicpm-v2.5",
+                          backend_options={"device": "cpu"}), encoder=encoder)
+    with pytest.raises(AnnotateError, match="cannot constrain"):
+        run_annotate(_cfg(images, tmp_path / "s2", minicpm_standin, backend="minicpm-v2.5", trust_remote_code=True,
+                          command_mode="constrained", backend_options={"device": "cpu"}), encoder=encoder)

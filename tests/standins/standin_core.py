@@ -23,11 +23,15 @@ COMMANDS = tuple(
     "\n".join(f"{label}: {opt}" for (label, _), opt in zip(_OPTIONS, combo))
     for combo in itertools.product(*(opts for _, opts in _OPTIONS))
 )
+# Like a real VLM, some answers follow the paper's template and some do not, so the engine's
+# regenerate-until-valid path is exercised: greedy may pick an off-template sentence and a seeded
+# resample a valid one.
+_T = "When driving in the current scenario, the driving decision-making thinking process is: "
 STRATEGIES = (
     "The road ahead is clear; keep the lane and maintain speed.",
-    "Vehicles are slowing in front; decelerate and keep a safe gap.",
+    _T + "vehicles are slowing in front, so decelerate and keep a safe gap.",
     "A turn is coming up; slow down and prepare to turn left.",
-    "Pedestrians are near the crossing; be ready to brake.",
+    _T + "pedestrians are near the crossing, so be ready to brake.",
     "The lane to the right is free; change lane right to pass.",
 )
 N_ANSWERS = len(COMMANDS) + len(STRATEGIES)
