@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -138,6 +139,16 @@ def timed(fn, repeat: int = 1) -> float:
     return best
 
 
+def timed_pair(ours, base, repeat: int = 5) -> tuple[float, float]:
+    """Best wall times of two functions called alternately ``repeat`` times each: on a shared
+    machine the load changes by the second, so a ratio is only fair between interleaved runs."""
+    t_ours, t_base = float("inf"), float("inf")
+    for _ in range(repeat):
+        t_base = min(t_base, timed(base))
+        t_ours = min(t_ours, timed(ours))
+    return t_ours, t_base
+
+
 # -- phases (each in its own process) ---------------------------------------------------------------
 
 
@@ -145,13 +156,17 @@ def phase_write(work: Path, rows: int, dim: int) -> dict:
     chunks = [synthetic_table(s, min(CHUNK, rows - s), dim) for s in range(0, rows, CHUNK)]
     nbytes = sum(c.nbytes for c in chunks)
     opts = parquet_options(chunks[0].schema, 65536)
-    bare_dir, opts_dir = work / "bare", work / "bare-opts"
-    bare_dir.mkdir()
-    opts_dir.mkdir()
-    t_bare = timed(lambda: [pq.write_table(c, bare_dir / f"{i}.parquet") for i, c in enumerate(chunks)])
-    t_opts = timed(lambda: [pq.write_table(c, opts_dir / f"{i}.parquet", **opts) for i, c in enumerate(chunks)])
-    writer = StoreWriter(work / "store", embedding_dim=dim, encoder_id=ENCODER, run_id="bench")
-    t_ours = timed(lambda: [writer.write(c) for c in chunks])
+    t_bare = t_opts = t_ours = float("inf")
+    for r in range(3):  # interleaved; the first StoreWriter store is kept for the next phases
+        out = [work / f"bare{r}", work / f"opts{r}", work / ("store" if r == 0 else f"store{r}")]
+        for d in out[:2]:
+            d.mkdir()
+        t_bare = min(t_bare, timed(lambda: [pq.write_table(c, out[0] / f"{i}.parquet") for i, c in enumerate(chunks)]))
+        t_opts = min(t_opts, timed(lambda: [pq.write_table(c, out[1] / f"{i}.parquet", **opts) for i, c in enumerate(chunks)]))
+        writer = StoreWriter(out[2], embedding_dim=dim, encoder_id=ENCODER, run_id="bench")
+        t_ours = min(t_ours, timed(lambda: [writer.write(c) for c in chunks]))
+        for d in out if r else out[:2]:
+            shutil.rmtree(d)
     size = sum(p.stat().st_size for p in (work / "store").rglob("*.parquet"))
     return {"rows": rows, "table_mb": nbytes / 2**20, "store_mb": size / 2**20,
             "t_bare": t_bare, "t_bare_opts": t_opts, "t_ours": t_ours}
@@ -171,10 +186,10 @@ def phase_open(work: Path, rows: int, dim: int, batches: int) -> dict:
     rss1, peak = rss_mb()
     arrays_mb = rows * (4 * dim + 12 + 2) / 2**20  # embedding, one-hot, two flags: what lookup serves
     assert first["present"].all()
-    t_ours = timed(lambda: [st.lookup(q) for q in queries], repeat=3)
     sid = st.resolve_set(None)
     stored = {c: st._arrays(sid).array(c, dim) for c in ("strategy_embedding", "command_onehot", "strategy_valid", "command_valid")}
-    t_np = timed(lambda: [{c: a[r] for c, a in stored.items()} for r in rows_idx], repeat=3)
+    t_ours, t_np = timed_pair(lambda: [st.lookup(q) for q in queries],
+                              lambda: [{c: a[r] for c, a in stored.items()} for r in rows_idx])
     # where lookup's time goes (for the report): the key index alone
     index = st._arrays(sid).index()
     t_find = timed(lambda: [index.find(q) for q in queries], repeat=3)
@@ -196,10 +211,9 @@ def phase_nearest(work: Path, n: int, quick: bool) -> dict:
     m = buf.matrix  # the same normalised float32 matrix for the bare baseline
     qn = normalise_rows(queries)
     out = {"n": n, "t_add": t_add, "t_mopen": t_mopen}
-    out["ours_1"] = timed(lambda: [buf.nearest(q) for q in queries[:16]], repeat=3) / 16
-    out["bare_1"] = timed(lambda: [int(np.argmax(m @ q)) for q in qn[:16]], repeat=3) / 16
-    out["ours_64"] = timed(lambda: buf.nearest(queries), repeat=3)
-    out["bare_64"] = timed(lambda: np.argmax(qn @ m.T, axis=1), repeat=3)
+    t1, b1 = timed_pair(lambda: [buf.nearest(q) for q in queries[:16]], lambda: [int(np.argmax(m @ q)) for q in qn[:16]])
+    out["ours_1"], out["bare_1"] = t1 / 16, b1 / 16
+    out["ours_64"], out["bare_64"] = timed_pair(lambda: buf.nearest(queries), lambda: np.argmax(qn @ m.T, axis=1))
     exact = buf.nearest(queries)
     assert (exact.rows[:, 0] == np.argmax(qn @ m.T, axis=1)).mean() > 0.99
     try:
@@ -208,8 +222,8 @@ def phase_nearest(work: Path, n: int, quick: bool) -> dict:
         return out
     idx = faiss.IndexFlatIP(FEATURE_DIM)
     idx.add(m)
-    out["faiss_1"] = timed(lambda: [idx.search(q[None], 1) for q in qn[:16]], repeat=3) / 16
-    out["faiss_64"] = timed(lambda: idx.search(qn, 1), repeat=3)
+    out["faiss_1"] = timed(lambda: [idx.search(q[None], 1) for q in qn[:16]], repeat=5) / 16
+    out["faiss_64"] = timed(lambda: idx.search(qn, 1), repeat=5)
     del idx
     kinds = {"faiss-ivf": {"nlist": int(np.sqrt(n)), "nprobe": 16}}
     if quick:

@@ -8,9 +8,9 @@ worker that uses one inherited from its parent hangs, see FACTS.md), and a per-i
 DuckDB costs milliseconds where a planner wants microseconds. So the constructor opens the store in
 the calling process, looks up all the keys once into numpy arrays, and closes the store before any
 worker exists. The dataset then holds only numpy arrays: with ``fork`` the workers share those pages
-copy-on-write (keys are a fixed-width numpy string array, not a list of Python objects, so touching
-them does not copy pages); with ``spawn`` the dataset pickles as plain arrays. A planner's keys are
-small: 28k nuScenes frames x 384-d float32 is 43 MB. The creating process id is recorded in
+copy-on-write (keys and texts are Arrow string arrays, not lists of Python objects, so reading them
+does not write reference counts into shared pages); with ``spawn`` the dataset pickles as plain
+arrays. A planner's keys are small: 28k nuScenes frames x 384-d float32 is 43 MB. The creating process id is recorded in
 :attr:`AnnotationDataset.loaded_in_pid`.
 
 Items are dicts of tensors that :func:`torch.utils.data.default_collate` stacks:
@@ -85,8 +85,9 @@ def lookup_strategy_text(store: Store, keys: Sequence[str], annotation_set: str 
 
 
 def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *, annotation_set: str | None = None,
-                           missing: str = "error", columns: Sequence[str] = DEFAULT_COLUMNS) -> dict[str, np.ndarray]:
-    """Look ``keys`` up in the store once and return the dataset's fields as numpy arrays (row i = key i).
+                           missing: str = "error", columns: Sequence[str] = DEFAULT_COLUMNS) -> dict[str, Any]:
+    """Look ``keys`` up in the store once and return the dataset's fields as arrays (row i = key i):
+    numpy arrays, and a ``pyarrow.StringArray`` for ``strategy_text``.
 
     Always includes ``present``. Under ``missing="error"`` absent keys raise the store's
     :class:`store.MissingKeysError` (naming how many, the first few and the store) before any item is served.
@@ -103,21 +104,23 @@ def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *
     # the store's decoded Parquet pages would otherwise stay resident in Arrow's memory pool
     # (measured here with mimalloc: 4.5x the arrays' size instead of 1.3x)
     pa.default_memory_pool().release_unused()
-    out: dict[str, np.ndarray] = {"present": looked["present"]}
+    out: dict[str, Any] = {"present": looked["present"]}
     for name in columns:
         if name == "strategy_text":
-            out[name] = np.array(["" if t is None else t for t in texts], dtype=str)
+            # one Arrow string array (offsets + bytes): no Python object per key for forked workers
+            # to copy pages of, and no padding to the longest text as a numpy str array would have
+            out[name] = pa.array(["" if t is None else t for t in texts], pa.string())
         else:
             out[name] = np.ascontiguousarray(looked[name], dtype=FIELDS[name])
     return out
 
 
-def _item(arrays: Mapping[str, np.ndarray], row: int) -> dict[str, Any]:
+def _item(arrays: Mapping[str, Any], row: int) -> dict[str, Any]:
     """Row ``row`` of the arrays as a dict of tensors (copies: items may be changed in place)."""
     item: dict[str, Any] = {}
     for name, arr in arrays.items():
         if name == "strategy_text":
-            item[name] = str(arr[row])
+            item[name] = arr[row].as_py()
         else:
             item[name] = torch.from_numpy(np.array(arr[row]))
     return item
@@ -143,7 +146,7 @@ class AnnotationDataset(Dataset):
         self.columns = tuple(columns)
         self.arrays = load_annotation_arrays(store_path, keys, annotation_set=annotation_set, missing=missing,
                                              columns=self.columns)
-        self.keys = np.array(keys, dtype=str)
+        self.keys = pa.array(keys, pa.string())
         self.loaded_in_pid = os.getpid()
         self._row_of: dict[str, int] | None = None
 
@@ -152,13 +155,13 @@ class AnnotationDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         item = _item(self.arrays, index)
-        item["key"] = str(self.keys[index])
+        item["key"] = self.keys[index].as_py()
         return item
 
     def row_of(self, key: str) -> int | None:
         """Row of ``key`` in this dataset, or None (the key index is built on first use, per process)."""
         if self._row_of is None:
-            self._row_of = {k: i for i, k in enumerate(self.keys.tolist())}
+            self._row_of = {k: i for i, k in enumerate(self.keys.to_pylist())}
         return self._row_of.get(key)
 
     def absent_item(self, key: str) -> dict[str, Any]:
