@@ -59,6 +59,8 @@ INDEXES = ("exact", "faiss-flat", "faiss-hnsw", "faiss-ivf")
 #: Default annotation columns returned with each neighbour.
 DEFAULT_COLUMNS = ("strategy_text", "strategy_embedding", "command_onehot", "command_index",
                    "strategy_valid", "command_valid")
+#: Rows per Parquet row group of a feature part: reads decode row groups in parallel.
+ROWS_PER_ROW_GROUP = 65536
 #: Upper bound of the (batch x rows) float32 score block held at once by exact search.
 SCORE_BLOCK_BYTES = 64 << 20
 
@@ -151,11 +153,35 @@ def add_features(store_path: str | os.PathLike, keys: Sequence[str], features: n
         # plain-encoded floats under zstd: dictionary encoding and byte_stream_split only slow reads
         # down for float vectors (measured here on 100k x 256: 0.56 s vs 0.90 s, same size)
         path = atomic_write_parquet(table, folder / name, compression="zstd", use_dictionary=False,
-                                    row_group_size=max(n, 1))
+                                    row_group_size=ROWS_PER_ROW_GROUP)
         manifest["parts"].append({"file": name, "rows": n})
         manifest["rows"] += n
         atomic_write_bytes(folder / MANIFEST, json.dumps(manifest, indent=1).encode())
     return path
+
+
+def _read_parts(folder: Path, parts: list[dict], dim: int) -> tuple[pa.Array, np.ndarray]:
+    """Keys (Arrow) and the (N, dim) float32 matrix of the listed parts, in order, copied once."""
+    tables = []
+    for part in parts:
+        path = folder / part["file"]
+        try:
+            table = pq.read_table(path)  # row groups decode in parallel
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise ValueError(f"{path}: unreadable feature part ({exc})") from exc
+        ftype = table.schema.field("features").type
+        if not pa.types.is_fixed_size_list(ftype) or ftype.list_size != dim:
+            raise FeatureDimError(f"{path}: holds features of type {ftype}, the manifest says {dim}-d vectors")
+        tables.append(table)
+    feats = np.empty((sum(t.num_rows for t in tables), dim), dtype=np.float32)
+    pos = 0
+    for table in tables:
+        for chunk in table.column("features").chunks:
+            n = len(chunk)
+            feats[pos:pos + n] = chunk.flatten().to_numpy(zero_copy_only=False).reshape(n, dim)
+            pos += n
+    keys = pa.concat_arrays([t.column("key").combine_chunks() for t in tables]) if tables else pa.array([], pa.string())
+    return keys, feats
 
 
 def load_features(store_path: str | os.PathLike, feature_set: str = "default") -> tuple[np.ndarray, np.ndarray]:
@@ -167,25 +193,7 @@ def load_features(store_path: str | os.PathLike, feature_set: str = "default") -
     manifest = _read_manifest(folder)
     if manifest is None:
         raise FileNotFoundError(f"{folder}: no feature set {feature_set!r} (add_features writes one)")
-    dim = int(manifest["dim"])
-    keys_parts, feat_parts = [], []
-    for part in manifest["parts"]:
-        path = folder / part["file"]
-        try:
-            t = pq.read_table(path)
-        except (OSError, pa.ArrowInvalid) as exc:
-            raise ValueError(f"{path}: unreadable feature part ({exc})") from exc
-        col = t.column("features").combine_chunks()
-        flat = col.flatten().to_numpy(zero_copy_only=False)
-        if flat.size != t.num_rows * dim:
-            raise FeatureDimError(f"{path}: holds {flat.size // max(t.num_rows, 1)}-d vectors, manifest says {dim}")
-        keys_parts.append(t.column("key").combine_chunks())
-        feat_parts.append(flat.reshape(t.num_rows, dim))
-    if not keys_parts:
-        return np.empty(0, dtype=object), np.empty((0, dim), dtype=np.float32)
-    keys = pa.concat_arrays(keys_parts)
-    feats = feat_parts[0] if len(feat_parts) == 1 else np.concatenate(feat_parts)
-    del feat_parts, t, col, flat
+    keys, feats = _read_parts(folder, manifest["parts"], int(manifest["dim"]))
     pa.default_memory_pool().release_unused()  # decoded Parquet pages, else kept resident by the pool
     if pc.count_distinct(keys).as_py() != len(keys):
         # a key stored more than once: keep its last row, the original order otherwise

@@ -203,3 +203,16 @@ def test_faiss_indexes(filled, index):
         np.testing.assert_allclose(a.similarities, e.similarities, atol=1e-5)
     assert approx.recall(sample=100, k=1) >= 0.9
     assert a.annotations["strategy_embedding"].shape == (20, 3, DIM)
+
+
+def test_part_that_disagrees_with_its_manifest(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    part = add_features(tmp_path, ["a"], np.ones((1, 2), np.float32))
+    pq.write_table(pa.table({"key": ["a"], "features": pa.FixedSizeListArray.from_arrays(pa.array([1.0, 2.0, 3.0], pa.float32()), 3)}), part)
+    with pytest.raises(FeatureDimError, match=rf"{part.name}: holds features of type .*3.*manifest says 2-d"):
+        load_features(tmp_path)
+    part.write_bytes(b"not parquet")
+    with pytest.raises(ValueError, match=rf"{part.name}: unreadable feature part"):
+        load_features(tmp_path)
