@@ -40,8 +40,8 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_with(path: str | os.PathLike, fill: Callable[[BinaryIO], None], overwrite: bool = True) -> Path:
-    """Call ``fill(file)`` on a temp file next to ``path``, fsync it, then move it onto ``path``.
+def _atomic_via_temp(path: str | os.PathLike, write: Callable[[Path], None], overwrite: bool) -> Path:
+    """``write(tmp)`` fills a temp file next to ``path`` (closed on return); fsync it, move it onto ``path``.
 
     With ``overwrite=False`` the move is a hard link, which fails with ``FileExistsError`` when
     ``path`` exists, so two writers racing for one name can never replace each other's file.
@@ -50,10 +50,12 @@ def atomic_write_with(path: str | os.PathLike, fill: Callable[[BinaryIO], None],
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path_for(path)
     try:
-        with open(tmp, "xb") as fh:
-            fill(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         if overwrite:
             os.replace(tmp, path)
         else:
@@ -69,6 +71,16 @@ def atomic_write_with(path: str | os.PathLike, fill: Callable[[BinaryIO], None],
     return path
 
 
+def atomic_write_with(path: str | os.PathLike, fill: Callable[[BinaryIO], None], overwrite: bool = True) -> Path:
+    """Call ``fill(file)`` on a new temp file next to ``path``, then publish it atomically onto ``path``
+    (for streamed output, e.g. exports); ``overwrite=False`` raises ``FileExistsError`` instead."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "xb") as fh:
+            fill(fh)
+
+    return _atomic_via_temp(path, write, overwrite)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:
     """Replace ``path`` with ``data`` atomically and durably; returns the path."""
     return atomic_write_with(path, lambda fh: fh.write(data), overwrite)
@@ -80,5 +92,6 @@ def atomic_write_parquet(table: pa.Table, path: str | os.PathLike, *, overwrite:
 
     The schema's metadata is kept (``pq.write_table`` stores it in the footer). ``overwrite=False``
     raises ``FileExistsError`` instead of replacing an existing file (and leaves no temp file).
+    pyarrow writes the temp file by path, through its own buffered I/O (not a Python file object).
     """
-    return atomic_write_with(path, lambda fh: pq.write_table(table, fh, **parquet_opts), overwrite)
+    return _atomic_via_temp(path, lambda tmp: pq.write_table(table, str(tmp), **parquet_opts), overwrite)

@@ -24,7 +24,7 @@ from store.errors import StoreError
 from store.manifest import SHARD_DIR, locked, read_manifest, utc_now, write_manifest
 from store.reader import Store
 from store.shards import Shard, load_contents
-from store.writer import file_sha256, parquet_options, set_infos
+from store.writer import parquet_options, set_infos, storage_table
 
 
 def _shadowed_rows(store: Store) -> dict[str, np.ndarray]:
@@ -96,13 +96,13 @@ def _write_merged(root: Path, shards: list[Shard], shadowed: dict[str, np.ndarra
         name = f"{SHARD_DIR}/compact-{stamp}-{len(entries):06d}.parquet"
         path = atomic_write_parquet(table, root / name, overwrite=False, **parquet_options(table.schema, rows_per_row_group))
         entries.append({"file": name, "rows": table.num_rows, "run_id": "compact", "run_ids": sorted(run_ids),
-                        "created_at": utc_now(), "size": path.stat().st_size, "sha256": file_sha256(path),
+                        "created_at": utc_now(), "size": path.stat().st_size,
                         "sets": set_infos(table)[1]})
         pending, buffered, run_ids = [], 0, set()
 
     try:
         for shard in shards:
-            table = pq.read_table(shard.path)
+            table = storage_table(pq.read_table(shard.path))
             drop = shadowed.get(shard.file)
             if drop is not None and drop.size:
                 keep = np.ones(table.num_rows, dtype=bool)

@@ -8,8 +8,10 @@ once per annotation set, indexed by :class:`store.keyindex.KeyIndex`.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import duckdb
 import numpy as np
@@ -28,19 +30,35 @@ from store.views import create_views
 DEFAULT_LOOKUP_COLUMNS: tuple[str, ...] = (
     "strategy_embedding", "command_onehot", "command_index", "strategy_valid", "command_valid")
 
-#: Stored columns lookup can load: numpy dtype and per-row shape (``None`` = the embedding size).
-_ARRAY_COLUMNS: dict[str, tuple[type, tuple[int | None, ...]]] = {
+#: Columns lookup returns: numpy dtype and per-row shape (``None`` = the embedding size).
+#: ``command_index`` is derived from ``command_onehot``: option index per category, -1 if none.
+_SPECS: dict[str, tuple[type, tuple[int | None, ...]]] = {
     "strategy_embedding": (np.float32, (None,)),
     "command_onehot": (np.int8, (ONEHOT_SIZE,)),
-    "command_probs": (np.float32, (PROB_SIZE,)),
+    "command_index": (np.int8, (len(CATEGORIES),)),
     "strategy_valid": (np.bool_, ()),
     "command_valid": (np.bool_, ()),
+    "command_probs": (np.float32, (PROB_SIZE,)),
     "strategy_attempts": (np.int16, ()),
     "command_attempts": (np.int16, ()),
 }
-#: Columns computed from stored ones: command_index (N, 4) int8 = option index per category, -1 if none.
-_DERIVED = {"command_index": "command_onehot"}
-LOOKUP_COLUMNS: tuple[str, ...] = (*_ARRAY_COLUMNS, *_DERIVED, "key", "present")
+#: Small per-row columns held side by side in one int8 (N, 18) array, so that a lookup gathers
+#: them in one pass over memory instead of four.
+_PACKED: dict[str, slice] = {
+    "command_onehot": slice(0, ONEHOT_SIZE),
+    "command_index": slice(ONEHOT_SIZE, ONEHOT_SIZE + len(CATEGORIES)),
+    "strategy_valid": slice(ONEHOT_SIZE + len(CATEGORIES), ONEHOT_SIZE + len(CATEGORIES) + 1),
+    "command_valid": slice(ONEHOT_SIZE + len(CATEGORIES) + 1, ONEHOT_SIZE + len(CATEGORIES) + 2),
+}
+_PACKED_WIDTH = ONEHOT_SIZE + len(CATEGORIES) + 2
+LOOKUP_COLUMNS: tuple[str, ...] = (*_SPECS, "key", "present")
+
+
+def _packed_view(packed: np.ndarray, column: str) -> np.ndarray:
+    """One column of a packed (N, 18) array (or of rows gathered from it), with its own dtype and shape."""
+    part = packed[:, _PACKED[column]]
+    return part[:, 0].view(np.bool_) if _SPECS[column][0] is np.bool_ else part
+
 
 # DuckDB connections inherited across fork must never be used or destroyed in the child.
 _INHERITED: list[Any] = []
@@ -60,11 +78,11 @@ def _fill(out: np.ndarray, chunk: pa.Array, mask: np.ndarray | None) -> None:
     valid = np.ones(n, dtype=bool) if chunk.null_count == 0 else chunk.is_valid().to_numpy(zero_copy_only=False)
     if pa.types.is_fixed_size_list(chunk.type):
         width = chunk.type.list_size
-        child = chunk.values.slice(chunk.offset * width, n * width)
-        if child.null_count:  # Parquet marks the slots of null lists as null too
-            child = child.fill_null(0)
-        vals = child.to_numpy(zero_copy_only=False)
-        vals = vals.reshape(n, width)
+        # the child's data buffer as is (zero-copy); slots of null lists hold junk and are zeroed below
+        child = chunk.values
+        data = np.frombuffer(child.buffers()[1], dtype=child.type.to_pandas_dtype())
+        start = child.offset + chunk.offset * width
+        vals = data[start:start + n * width].reshape(n, width)
     elif pa.types.is_list(chunk.type) or pa.types.is_large_list(chunk.type):
         width = out.shape[1]
         vals = np.zeros((n, width), dtype=out.dtype)
@@ -78,6 +96,23 @@ def _fill(out: np.ndarray, chunk: pa.Array, mask: np.ndarray | None) -> None:
         out[~valid] = 0
 
 
+@dataclass(frozen=True)
+class _Piece:
+    """One row group of a shard: where its rows of the set go in the set's arrays."""
+
+    path: Path
+    row_group: int
+    offset: int
+    rows: int
+    mask: np.ndarray | None  # which of the row group's rows belong to the set (None: all)
+
+
+def _read_threads() -> int:
+    """Row groups decoded at once: Parquet decodes one column chunk on one thread, so loading a
+    single column is parallel only across row groups. Capped to bound the decoded pages in flight."""
+    return max(1, min(len(os.sched_getaffinity(0)), 8))
+
+
 class _SetArrays:
     """One annotation set's rows in numpy, in load order (manifest order, then row order)."""
 
@@ -87,55 +122,97 @@ class _SetArrays:
         self.rows = sum(s.sets[set_id] for s in self.shards)
         self.arrays: dict[str, np.ndarray] = {}
         self._index: KeyIndex | None = None
+        self._pieces: list[_Piece] | None = None
 
-    def _chunks(self, columns: list[str]) -> Iterable[tuple[dict[str, pa.Array], np.ndarray | None]]:
-        """Row groups of the set's shards: the columns asked for and the mask of this set's rows."""
-        for shard in self.shards:
-            mixed = shard.sets[self.set_id] != shard.rows
-            pf = pq.ParquetFile(shard.path)
-            read = columns + (["annotation_set"] if mixed and "annotation_set" not in columns else [])
-            for rg in range(pf.num_row_groups):
-                tbl = pf.read_row_group(rg, columns=read)
-                mask = None
-                if mixed:
-                    mask = pc.equal(tbl.column("annotation_set").cast(pa.string()), self.set_id)
-                    mask = mask.combine_chunks().to_numpy(zero_copy_only=False)
-                yield {c: tbl.column(c).combine_chunks() for c in columns}, mask
+    def pieces(self) -> list[_Piece]:
+        """The set's row groups in load order, with their offsets (masks read for mixed shards)."""
+        if self._pieces is None:
+            pieces, offset = [], 0
+            for shard in self.shards:
+                md = pq.ParquetFile(shard.path).metadata
+                mixed = shard.sets[self.set_id] != shard.rows
+                for rg in range(md.num_row_groups):
+                    mask = None
+                    n = md.row_group(rg).num_rows
+                    if mixed:
+                        col = pq.ParquetFile(shard.path).read_row_group(rg, columns=["annotation_set"]).column(0)
+                        mask = pc.equal(col.cast(pa.string()), self.set_id).combine_chunks().to_numpy(zero_copy_only=False)
+                        n = int(mask.sum())
+                    if n:
+                        pieces.append(_Piece(shard.path, rg, offset, n, mask))
+                        offset += n
+            if offset != self.rows:
+                raise StoreError(f"annotation set {self.set_id}: shards hold {offset} rows, the manifest records {self.rows}")
+            self._pieces = pieces
+        return self._pieces
+
+    def map(self, fn: Callable[[_Piece], Any]) -> list[Any]:
+        """``fn`` over every piece, several row groups at once; results in piece order."""
+        pieces = self.pieces()
+        if len(pieces) <= 1 or _read_threads() == 1:
+            return [fn(p) for p in pieces]
+        with ThreadPoolExecutor(_read_threads()) as pool:
+            return list(pool.map(fn, pieces))
+
+    @staticmethod
+    def _read(piece: _Piece, column: str) -> pa.Array:
+        """One column of a piece, all rows of the row group."""
+        col = pq.ParquetFile(piece.path).read_row_group(piece.row_group, columns=[column], use_threads=False).column(0)
+        return col.combine_chunks()
+
+    def read_keys(self, piece: _Piece) -> pa.Array:
+        """The keys of the set's rows in a piece."""
+        k = self._read(piece, "key")
+        return k if piece.mask is None else k.filter(pa.array(piece.mask))
 
     def index(self) -> KeyIndex:
         """The key index (built on first use): newest-wins by created_at, then load order."""
         if self._index is None:
-            keys: list[pa.Array] = []
             created = np.empty(self.rows, dtype=np.int64)
-            pos = 0
-            for cols, mask in self._chunks(["key", "created_at"]):
-                k = cols["key"] if mask is None else cols["key"].filter(pa.array(mask))
-                keys.append(k)
-                _fill(created[pos:pos + len(k)], cols["created_at"].cast(pa.int64()), mask)
-                pos += len(k)
+
+            def read(p: _Piece) -> pa.Array:
+                _fill(created[p.offset:p.offset + p.rows], self._read(p, "created_at").cast(pa.int64()), p.mask)
+                return self.read_keys(p)
+
+            keys = self.map(read)
             width = key_width(keys)
             fixed = np.empty(self.rows, dtype=f"S{width}")
-            pos = 0
-            for k in keys:
-                fixed[pos:pos + len(k)] = arrow_to_fixed(k, width)
-                pos += len(k)
+            for p, k in zip(self.pieces(), keys):
+                fixed[p.offset:p.offset + p.rows] = arrow_to_fixed(k, width)
             del keys
             order = None if self.rows < 2 or bool((np.diff(created) >= 0).all()) else created
             self._index = KeyIndex(fixed, order)
+            pa.default_memory_pool().release_unused()
         return self._index
 
+    def _load(self, out: np.ndarray, column: str) -> None:
+        """Fill ``out`` (rows of this set, load order) with a stored column, row groups in parallel."""
+        self.map(lambda p: _fill(out[p.offset:p.offset + p.rows], self._read(p, column), p.mask))
+
+    def packed(self) -> np.ndarray:
+        """The (N, 18) int8 array of one-hot, command index and both validity flags (see _PACKED)."""
+        if "_packed" not in self.arrays:
+            packed = np.zeros((self.rows, _PACKED_WIDTH), dtype=np.int8)
+            self._load(packed[:, _PACKED["command_onehot"]], "command_onehot")
+            for flag in ("strategy_valid", "command_valid"):
+                self._load(packed[:, _PACKED[flag].start], flag)
+            step = 1 << 20  # derive the indices in slices: bounded temporaries
+            for a in range(0, self.rows, step):
+                packed[a:a + step, _PACKED["command_index"]] = _command_index(packed[a:a + step, _PACKED["command_onehot"]])
+            self.arrays["_packed"] = packed
+            pa.default_memory_pool().release_unused()
+        return self.arrays["_packed"]
+
     def array(self, column: str, embedding_dim: int) -> np.ndarray:
-        """The whole set's values of a stored column (loaded on first use into one buffer)."""
+        """The whole set's values of a lookup column (loaded on first use into one buffer)."""
+        if column in _PACKED:
+            return _packed_view(self.packed(), column)
         if column not in self.arrays:
-            dtype, shape = _ARRAY_COLUMNS[column]
-            shape = tuple(embedding_dim if s is None else s for s in shape)
-            out = np.empty((self.rows, *shape), dtype=dtype)
-            pos = 0
-            for cols, mask in self._chunks([column]):
-                n = len(cols[column]) if mask is None else int(mask.sum())
-                _fill(out[pos:pos + n], cols[column], mask)
-                pos += n
+            dtype, shape = _SPECS[column]
+            out = np.empty((self.rows, *(embedding_dim if s is None else s for s in shape)), dtype=dtype)
+            self._load(out, column)
             self.arrays[column] = out
+            pa.default_memory_pool().release_unused()  # decoded pages would stay resident in Arrow's pool
         return self.arrays[column]
 
 
@@ -276,25 +353,27 @@ class Store:
         if missing == "error" and not present.all():
             self._raise_missing(keys, present, sid)
         out: dict[str, np.ndarray] = {}
+        absent = None if present.all() else ~present
+        arrays = self._arrays(sid) if sid is not None else None
+        if any(c in _PACKED for c in columns):
+            packed = arrays.packed()[rows] if arrays else np.zeros((len(keys), _PACKED_WIDTH), dtype=np.int8)
+            if absent is not None:
+                packed[absent] = 0
+                packed[absent, _PACKED["command_index"]] = -1
         for col in columns:
-            if col == "present":
-                continue
             if col == "key":
                 out["key"] = np.asarray(keys, dtype=object)
-                continue
-            src = _DERIVED.get(col, col)
-            dtype, shape = _ARRAY_COLUMNS[src]
-            if sid is None:
-                full = np.zeros((0, *(self.embedding_dim if s is None else s for s in shape)), dtype=dtype)
-                vals = np.zeros((len(keys), *full.shape[1:]), dtype=dtype)
-            else:
-                vals = self._arrays(sid).array(src, self.embedding_dim)[rows]
-                if not present.all():
-                    vals[~present] = 0
-            if col == "command_index":
-                vals = _command_index(vals)
-                vals[~present] = -1
-            out[col] = vals
+            elif col in _PACKED:
+                out[col] = np.ascontiguousarray(_packed_view(packed, col))
+            elif col != "present":
+                if arrays is None:  # empty store: every key absent
+                    dtype, shape = _SPECS[col]
+                    vals = np.zeros((len(keys), *(self.embedding_dim if s is None else s for s in shape)), dtype=dtype)
+                else:
+                    vals = arrays.array(col, self.embedding_dim)[rows]
+                    if absent is not None:
+                        vals[absent] = 0
+                out[col] = vals
         out["present"] = present
         return out
 
@@ -355,8 +434,8 @@ def pending(root: str | os.PathLike, keys: Sequence[str], annotation_set: str, *
     contents = load_contents(root, skip_bad=skip_bad)
     if contents is None or not keys:
         return keys
-    done = [cols["key"] if mask is None else cols["key"].filter(pa.array(mask))
-            for cols, mask in _SetArrays(annotation_set, contents.shards)._chunks(["key"])]
+    arrays = _SetArrays(annotation_set, contents.shards)
+    done = arrays.map(arrays.read_keys)
     if not done:
         return keys
     query = pa.array(keys, type=pa.string())

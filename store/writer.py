@@ -7,7 +7,6 @@ A crash at any point leaves the manifest listing only whole shards.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 from pathlib import Path
@@ -61,13 +60,26 @@ def parquet_options(schema: pa.Schema, rows_per_row_group: int) -> dict[str, Any
     }
 
 
-def file_sha256(path: Path) -> str:
-    """sha256 of a file (recorded per shard in the manifest)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+def storage_table(table: pa.Table) -> pa.Table:
+    """``table`` with the fixed-size list columns' values declared non-null, as shards store them.
+
+    The annotation schema lets list values be null; Parquet then keeps a definition level per
+    float and pyarrow decodes embeddings about 30% slower (measured here: 65k x 384, 0.52 s vs
+    0.37 s). Values are never null (null vectors are null lists), so shards declare them so.
+    """
+    fields = []
+    for f in table.schema:
+        t = f.type
+        if pa.types.is_fixed_size_list(t) and t.value_field.nullable:
+            t = pa.list_(t.value_field.with_nullable(False), t.list_size)
+        fields.append(f.with_type(t))
+    schema = pa.schema(fields, metadata=table.schema.metadata)
+    if schema.equals(table.schema):
+        return table
+    try:
+        return table.cast(schema)
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        raise StoreError(f"a vector column holds null values inside a vector: {exc}") from exc
 
 
 def set_infos(table: pa.Table) -> tuple[dict[str, dict[str, Any]], dict[str, int]]:
@@ -199,6 +211,7 @@ class StoreWriter:
         self._check_sets(manifest, infos)
         if self._next_chunk is None:
             self._next_chunk = self._highest_chunk(manifest) + 1
+        table = storage_table(table)
         opts = parquet_options(table.schema, self.rows_per_row_group)
         while True:
             name = shard_name(self.run_id, self._next_chunk)
@@ -211,7 +224,7 @@ class StoreWriter:
         self._next_chunk += 1
         path = self.root / name
         entry = {"file": name, "rows": table.num_rows, "run_id": self.run_id, "chunk": chunk,
-                 "created_at": utc_now(), "size": path.stat().st_size, "sha256": file_sha256(path), "sets": counts}
+                 "created_at": utc_now(), "size": path.stat().st_size, "sets": counts}
         committed = False
         try:
             with locked(self.root):

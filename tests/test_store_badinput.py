@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from annotate.cli import app
 from schemas import META_SCHEMA_VERSION, SCHEMA_VERSION
-from store import BadShardError, StoreError, StoreMismatchError, StoreWriter, open_store, pending
+from store import BadShardError, MissingKeysError, StoreError, StoreMismatchError, StoreWriter, open_store, pending
 from store_rows import ENCODER, make_table, set_fields
 
 DIM = 8
@@ -164,3 +164,15 @@ def test_cli_reports_bad_files_and_skips_them(root):
     # compaction with --skip-bad left the bad entry listed and its file untouched
     with pytest.raises(BadShardError, match="truncated"):
         open_store(root)
+
+
+def test_every_shard_bad_leaves_an_empty_readable_store(root):
+    for p in (root / "shards").iterdir():
+        p.unlink()
+    st = open_store(root, skip_bad=True)
+    assert len(st.skipped) == 3 and count(st) == 0
+    got = st.lookup(["k0-1", "k1-2"], missing="mask")
+    assert not got["present"].any() and (got["command_index"] == -1).all()
+    assert got["strategy_embedding"].shape == (2, DIM) and not got["strategy_embedding"].any()
+    with pytest.raises(MissingKeysError, match="2 of 2 keys .* empty"):
+        st.lookup(["k0-1", "k1-2"])

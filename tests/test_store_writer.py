@@ -20,7 +20,6 @@ import store.compaction as store_compact
 from schemas import META_SCHEMA_VERSION, SCHEMA_VERSION, rows_to_table
 from store import StoreMismatchError, StoreWriter, compact, open_store, pending
 from store.manifest import read_manifest
-from store.writer import file_sha256
 from store_rows import ENCODER, expected_embedding, make_rows, make_table, set_fields
 
 DIM = 8
@@ -50,7 +49,7 @@ def test_write_commits_whole_shard_with_manifest_entry(tmp_path):
     (entry,) = m.shards
     path = root / name
     assert entry["rows"] == 250 and entry["run_id"] == "r1" and entry["chunk"] == 0
-    assert entry["size"] == path.stat().st_size and entry["sha256"] == file_sha256(path)
+    assert entry["size"] == path.stat().st_size
     sid = set_fields()["annotation_set"]
     assert entry["sets"] == {sid: 250} and m.annotation_sets[sid]["model_id"] == "test/model"
     pf = pq.ParquetFile(path)
