@@ -261,29 +261,34 @@ def _show_row(r: dict[str, Any]) -> str:
 def store_stats(st: Store, *, top: int = 10) -> dict[str, Any]:
     """What a store holds, as plain data (the `realad stats` output)."""
     one = lambda q, p=None: st.sql(q, p).to_pylist()  # noqa: E731
+    # the newest-wins window is computed once, not once per statistic
+    st.sql("CREATE OR REPLACE TEMP TABLE stats_rows AS SELECT key, annotation_set, shadowed, strategy_valid, "
+           "command_valid, error, strategy_error, command_error, strategy_attempts, command_attempts, "
+           f"{', '.join(CATEGORIES)} FROM annotations_all")
+    st.sql("CREATE OR REPLACE TEMP VIEW stats_current AS SELECT * FROM stats_rows WHERE NOT shadowed")
     totals = one("SELECT count(*) AS rows, count(*) FILTER (WHERE shadowed) AS shadowed, "
-                 "count(DISTINCT key) AS keys FROM annotations_all")[0]
+                 "count(DISTINCT key) AS keys FROM stats_rows")[0]
     sets = []
     for info in st.annotation_sets():
         p = {"s": info["id"]}
         rates = one("SELECT count(*) AS rows, avg(strategy_valid::INT) AS strategy_valid, avg(command_valid::INT) AS command_valid, "
                     "avg((strategy_valid AND command_valid)::INT) AS both_valid, count(error) AS errors, "
                     "avg((strategy_attempts = 1)::INT) AS strategy_first_try, avg((command_attempts = 1)::INT) AS command_first_try "
-                    "FROM annotations WHERE annotation_set = $s", p)[0]
+                    "FROM stats_current WHERE annotation_set = $s", p)[0]
         attempts = {}
         for col, prompt in (("strategy_attempts", info.get("strategy_prompt_id")), ("command_attempts", info.get("command_prompt_id"))):
-            hist = one(f"SELECT {col} AS n, count(*) AS c FROM annotations WHERE annotation_set = $s GROUP BY 1 ORDER BY 1", p)
+            hist = one(f"SELECT {col} AS n, count(*) AS c FROM stats_current WHERE annotation_set = $s GROUP BY 1 ORDER BY 1", p)
             attempts[col] = {"prompt": prompt, "histogram": {str(h["n"]): h["c"] for h in hist}}
         commands = {}
         for cat in CATEGORIES:
             dist = {h["v"] if h["v"] is not None else "(invalid)": h["c"] for h in
-                    one(f"SELECT {cat} AS v, count(*) AS c FROM annotations WHERE annotation_set = $s GROUP BY 1", p)}
+                    one(f"SELECT {cat} AS v, count(*) AS c FROM stats_current WHERE annotation_set = $s GROUP BY 1", p)}
             commands[cat] = {opt: dist.pop(opt, 0) for opt in OPTIONS[cat]} | dist
         failures = one(
             "SELECT kind, message, count(*) AS count FROM ("
-            " SELECT 'error' AS kind, error AS message FROM annotations WHERE annotation_set = $s AND error IS NOT NULL"
-            " UNION ALL SELECT 'strategy', strategy_error FROM annotations WHERE annotation_set = $s AND NOT strategy_valid"
-            " UNION ALL SELECT 'command', command_error FROM annotations WHERE annotation_set = $s AND NOT command_valid"
+            " SELECT 'error' AS kind, error AS message FROM stats_current WHERE annotation_set = $s AND error IS NOT NULL"
+            " UNION ALL SELECT 'strategy', strategy_error FROM stats_current WHERE annotation_set = $s AND NOT strategy_valid"
+            " UNION ALL SELECT 'command', command_error FROM stats_current WHERE annotation_set = $s AND NOT command_valid"
             f") GROUP BY 1, 2 ORDER BY count DESC, kind, message LIMIT {int(top)}", p)
         info = {**info, "stored_rows": info.pop("rows")}  # shadowed rows included; "rows" below are current
         sets.append({**info, **rates, "attempts": attempts, "commands": commands, "failures": failures})

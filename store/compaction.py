@@ -6,11 +6,14 @@ they are. Order of the swap: write the new shards -> replace the manifest under 
 (the rewritten entries replaced in place, entries that writers appended meanwhile kept after
 them) -> delete the old files. A crash at any step leaves a consistent store; readers that opened
 the old manifest keep working until the old files are deleted. Nothing but shadowed rows is dropped.
+Temp files that killed writers left behind (``.tmp-*``) are removed once they are an hour old
+(a live writer's temp file is younger than that).
 """
 from __future__ import annotations
 
 import datetime as _dt
 import os
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -19,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from store.atomic import atomic_write_parquet
+from store.atomic import TEMP_PREFIX, TEMP_SUFFIX, atomic_write_parquet
 from store.errors import StoreError
 from store.manifest import SHARD_DIR, locked, read_manifest, utc_now, write_manifest
 from store.reader import Store
@@ -32,6 +35,23 @@ def _shadowed_rows(store: Store) -> dict[str, np.ndarray]:
     t = store.sql("SELECT shard, list(shard_row ORDER BY shard_row) AS rows FROM annotations_all "
                   "WHERE shadowed GROUP BY shard")
     return {s: np.asarray(r, dtype=np.int64) for s, r in zip(t.column("shard").to_pylist(), t.column("rows").to_pylist())}
+
+
+STALE_TEMP_S = 3600.0
+
+
+def _remove_stale_temps(root: Path, older_than_s: float = STALE_TEMP_S) -> int:
+    """Delete temp files of dead writers (older than ``older_than_s``) in the store; how many."""
+    removed = 0
+    now = time.time()
+    for folder in (root, root / SHARD_DIR):
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            if p.name.startswith(TEMP_PREFIX) and p.name.endswith(TEMP_SUFFIX) and now - p.stat().st_mtime > older_than_s:
+                p.unlink(missing_ok=True)
+                removed += 1
+    return removed
 
 
 def compact(root: str | os.PathLike, *, skip_bad: bool = False, rows_per_shard: int = 131072,
@@ -50,11 +70,12 @@ def compact(root: str | os.PathLike, *, skip_bad: bool = False, rows_per_shard: 
         shadowed = _shadowed_rows(store)
     finally:
         store.close()
+    removed_temps = _remove_stale_temps(root)
     small = [s for s in contents.shards if s.rows < rows_per_row_group]
     rewrite = [s for s in contents.shards if s.file in shadowed or (len(small) > 1 and s in small)]
     report = {"shards_before": len(contents.shards), "rows_before": sum(s.rows for s in contents.shards),
               "dropped_rows": int(sum(len(v) for v in shadowed.values())), "rewritten_shards": len(rewrite),
-              "skipped": contents.skipped}
+              "skipped": contents.skipped, "removed_temp_files": removed_temps}
     if not rewrite:
         return {**report, "shards_after": report["shards_before"], "rows_after": report["rows_before"]}
     new_entries = _write_merged(root, rewrite, shadowed, rows_per_shard, rows_per_row_group)

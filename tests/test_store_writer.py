@@ -146,7 +146,12 @@ def test_compact_drops_only_shadowed_rows_and_keeps_answers(tmp_path):
     w.write(make_table(keys(40, 100), DIM, salt="v2"))
     w.write(make_table(keys(0, 30), DIM, model_id="other/model"))
     stray = tmp_path / "shards" / ".tmp-deadbeef-part.parquet.partial"
-    stray.write_bytes(b"temp file of a killed writer")
+    stray.write_bytes(b"temp file of a writer that may still be running")
+    dead = tmp_path / "shards" / ".tmp-cafe-part.parquet.partial"
+    dead.write_bytes(b"temp file of a writer killed two hours ago")
+    os.utime(dead, (time.time() - 7200, time.time() - 7200))
+    foreign = tmp_path / "shards" / "someone-elses.parquet"
+    foreign.write_bytes(b"not ours")
     st = open_store(tmp_path)
     query = "SELECT * EXCLUDE (created_at) FROM annotations ORDER BY key, annotation_set"
     before = st.sql(query)
@@ -155,6 +160,7 @@ def test_compact_drops_only_shadowed_rows_and_keeps_answers(tmp_path):
     old_files = [s.path for s in st.shards]
     report = compact(tmp_path, rows_per_row_group=1000)
     assert report["rows_before"] == 150 and report["dropped_rows"] == 20 and report["rows_after"] == 130
+    assert report["removed_temp_files"] == 1 and not dead.exists() and foreign.exists()
     st2 = open_store(tmp_path)
     assert st2.sql(query).equals(before)
     assert st2.sql("SELECT count(*) AS n FROM annotations_all WHERE shadowed")["n"][0].as_py() == 0
