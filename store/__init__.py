@@ -4,7 +4,7 @@ Public API (see the modules for details):
 
 - :class:`StoreWriter` (``store.writer``): append rows, one atomic shard per write, manifest under a lock.
 - :func:`pending` / :func:`open_store` / :class:`Store` (``store.reader``): resume and read.
-- :func:`compact` (``store.compact``): rewrite without shadowed rows.
+- :func:`compact` (``store.compaction``): rewrite without shadowed rows, merge small shards.
 - errors (``store.errors``): :class:`StoreError` and its subclasses.
 """
 from store.atomic import atomic_write_bytes, atomic_write_parquet

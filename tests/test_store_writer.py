@@ -275,14 +275,14 @@ def test_reader_process_always_sees_whole_shards_while_a_writer_writes(tmp_path)
 
 def test_writer_killed_mid_shard_leaves_a_readable_store(tmp_path):
     rng = random.Random(1234)
-    rows, dim = 6000, 256
+    rows, dim = 12000, 256  # ~12 MB shards: a write lasts long enough to be killed inside it
     for attempt in range(4):
         proc = _spawn_writer(tmp_path, "victim", 50, rows, dim=dim)
         for _ in range(rng.randint(1, 3)):  # let it commit a shard or two, then kill it mid-write
             line = proc.stdout.readline()
             while line and not line.startswith("writing"):
                 line = proc.stdout.readline()
-        time.sleep(rng.uniform(0.0, 0.25))
+        time.sleep(rng.uniform(0.005, 0.05))
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         proc.stdout.close()
