@@ -1,6 +1,6 @@
 """Benchmark: answers validated per second by annotate.parse, against a bare regex baseline.
 
-Run: ``python bench/parse.py [--n 30000] [--seed 0] [--repeat 3]``
+Run from the repo root: ``python -m bench.parse [--n 30000] [--seed 0] [--repeat 3]``
 
 Inputs are a seeded mix of realistic VLM outputs for each prompt: canonical answers, markdown
 (bold, bullets, backticks, fences), chatter around the answer, JSON-shaped answers and invalid
@@ -18,17 +18,11 @@ import argparse
 import json
 import random
 import re
-import sys
 import time
-from pathlib import Path
 from typing import Callable, Sequence
 
-# bench/ holds scripts named like the project's packages (bench/annotate.py): keep the script's
-# own folder off the import path so `annotate` is the package.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
-import schemas  # noqa: E402
-from annotate.parse import STRATEGY_OPENING, parse_command, parse_command_probs, parse_strategy  # noqa: E402
+import schemas
+from annotate.parse import STRATEGY_OPENING, parse_command, parse_command_probs, parse_strategy
 
 TEMPLATE = f"{STRATEGY_OPENING}, the driving decision-making thinking process is:"
 DECISIONS = (

@@ -1,6 +1,6 @@
 """Listing nuScenes CAM_FRONT key frames: realad's reader vs the official devkit, on trainval-shaped tables.
 
-    .venv/bin/python -m bench.bench_nuscenes_reader [--scale 0.05]
+    .venv/bin/python -m bench.nuscenes_reader [--scale 0.05]
 
 Writes a synthetic table set shaped like v1.0-trainval (34,149 samples x 78 sample_data each = 2.7M
 records at --scale 1; 12 sensor channels, camera sweeps between key frames) to a temp folder, then lists
