@@ -13,7 +13,7 @@ camera (perspective, 2-3 lanes, the ego lane at the centre of the image) in one 
   pedestrian on the zebra in the ego lane.
 
 Other-lane vehicles, roadside trees, clouds, colour jitter and pixel noise are distractors. Every
-label's cue is drawn large enough to survive the demo model's small input (about 336x168 pixels).
+label's cue is drawn large enough to survive the demo model's small input (224x112 pixels).
 
 Decision rules (one place, :func:`decide`), in the vocabulary of :data:`schemas.OPTIONS`:
 

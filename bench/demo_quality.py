@@ -1,6 +1,6 @@
 """How good is the bundled demo model? One command, held-out scenes, the ordinary hf backend.
 
-    .venv/bin/python bench/demo_quality.py [--frames 96] [--model demo] [--json out.json]
+    .venv/bin/python -m bench.demo_quality [--frames 96] [--model demo] [--json out.json]
 
 On held-out seeds (never trained on) it measures, through ``get_backend("hf", model)``:
 
@@ -19,17 +19,14 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import schemas  # noqa: E402
-from annotate import parse  # noqa: E402
-from annotate.backends import GenRequest, get_backend  # noqa: E402
-from annotate.demo import agreement, ask_commands, heldout_scenes, parsed_choices  # noqa: E402
-from prompts import load_prompt  # noqa: E402
+import schemas
+from annotate import parse
+from annotate.backends import GenRequest, get_backend
+from annotate.demo import agreement, ask_commands, heldout_scenes, parsed_choices
+from prompts import load_prompt
 
 MAX_ATTEMPTS = 5
 

@@ -90,7 +90,7 @@ def _find(pred, limit: int = 2000) -> int:
 def _pixels(seed: int, **overrides) -> np.ndarray:
     """Render seed's scene with attributes overridden, at a small size (the cue must still show)."""
     a = {**_attrs(seed), **overrides}
-    img = scenes.render(a, random.Random(f"render-{seed}"), size=(336, 189), noise_seed=seed)
+    img = scenes.render(a, random.Random(f"render-{seed}"), size=(224, 126), noise_seed=seed)
     return np.asarray(img).astype(int)
 
 

@@ -1,0 +1,172 @@
+"""``realad demo``: the whole pipeline on generated scenes with the bundled demo model, offline.
+
+It writes held-out synthetic scenes (:mod:`annotate.scenes`, seeds never used in training) as a
+nuScenes ``v1.0-mini`` layout, annotates them with ``--model demo`` through
+:func:`annotate.engine.run_annotate` (nuscenes source, hf backend, default text encoder, store
+writer: the code path of a real run), prints the run summary, a few stored rows and how they
+compare with the scenes' own commands, and the next commands to try.
+
+The helpers that ask the demo model about scenes and score its answers (:func:`ask_commands`,
+:func:`agreement`) are shared by ``bench/demo_quality.py`` and ``tests/test_demo.py``.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING, Sequence
+
+import schemas
+from prompts import load_prompt
+
+if TYPE_CHECKING:  # the scene generator (numpy, PIL) loads when a demo runs, not with the CLI
+    from annotate.scenes import Scene
+
+#: Key frames per generated nuScenes scene.
+FRAMES_PER_SCENE = 6
+GROUND_TRUTH_FILE = "ground_truth.json"
+
+
+def heldout_scenes(n: int, start: int | None = None) -> list[Scene]:
+    """``n`` scenes with seeds ``start .. start+n-1`` (default: the held-out range), at 1600x900."""
+    from annotate import scenes
+
+    base = scenes.HELDOUT_SEED_BASE if start is None else start
+    return [scenes.generate_scene(base + i) for i in range(n)]
+
+
+def ask_commands(backend, scene_list: Sequence[Scene], *, constrained: bool, seed: int | None = None) -> list[str]:
+    """The model's answers to the paper's command prompt, one per scene, in scene order."""
+    from annotate.backends import GenRequest
+
+    prompt = load_prompt("paper_command").text
+    reqs = [GenRequest(image=s.image, prompt=prompt, constrained=constrained, seed=seed) for s in scene_list]
+    return backend.generate(reqs)
+
+
+def parsed_choices(answers: Sequence[str]) -> list[dict | None]:
+    """Each answer's command choices (``None`` where the answer is invalid)."""
+    from annotate import parse
+
+    out = []
+    for a in answers:
+        r = parse.parse_command(a)
+        out.append(r.choices if r.ok else None)
+    return out
+
+
+def agreement(choices: Sequence[dict | None], scene_list: Sequence[Scene]) -> dict[str, float]:
+    """Per category, the fraction of scenes whose predicted option equals the scene's own command.
+
+    An invalid answer (``None``) counts as a disagreement in every category.
+    """
+    if len(choices) != len(scene_list):
+        raise ValueError(f"{len(choices)} answers for {len(scene_list)} scenes")
+    n = max(1, len(scene_list))
+    return {
+        cat: sum(1 for c, s in zip(choices, scene_list) if c is not None and c[cat] == s.commands[cat]) / n
+        for cat in schemas.CATEGORIES
+    }
+
+
+def write_demo_dataset(root: Path, frames: int) -> list[str]:
+    """Write ``frames`` held-out scenes as a nuScenes v1.0-mini layout at ``root`` plus its ground truth.
+
+    ``root/ground_truth.json`` maps each sample token to the scene's seed, commands, strategy and
+    attributes, so the stored annotations can be compared with what the scenes show.
+    """
+    from annotate import scenes
+    from annotate.sources.nuscenes_layout import write_nuscenes_layout
+
+    generated = [scenes.generate_scene(scenes.DEMO_SEED_BASE + i) for i in range(frames)]
+    groups = [generated[i : i + FRAMES_PER_SCENE] for i in range(0, frames, FRAMES_PER_SCENE)]
+    tokens = write_nuscenes_layout(root, [[s.image for s in g] for g in groups], version="v1.0-mini")
+    truth = {
+        tok: {"seed": s.seed, "commands": s.commands, "strategy": s.strategy, "attributes": s.attributes}
+        for tok, s in zip(tokens, generated)
+    }
+    (root / GROUND_TRUTH_FILE).write_text(json.dumps(truth, indent=2) + "\n")
+    return tokens
+
+
+def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=print) -> dict:
+    """Build the dataset, annotate it into ``out/store``, print what happened; returns the figures."""
+    from annotate.engine import AnnotateConfig, run_annotate
+    from store import open_store
+
+    if frames < 1:
+        raise ValueError(f"--frames must be at least 1, got {frames}")
+    out = Path(out).resolve()
+    root, store_dir = out / "nuscenes", out / "store"
+    for p in (root, store_dir):  # a demo folder is regenerated as a whole, never mixed with an old one
+        if p.exists():
+            shutil.rmtree(p)
+    echo(f"writing {frames} generated front-camera frames as a nuScenes v1.0-mini layout in {root}")
+    write_demo_dataset(root, frames)
+    truth = json.loads((root / GROUND_TRUTH_FILE).read_text())
+    echo("annotating them with the bundled demo model (hf backend, paper prompts, default text encoder)")
+    cfg = AnnotateConfig(
+        root=str(root),
+        store=str(store_dir),
+        model="demo",
+        source="nuscenes",
+        source_options={"version": "v1.0-mini"},
+        progress=progress,
+    )
+    summary = run_annotate(cfg)
+    echo(summary.to_text())
+    st = open_store(store_dir)
+    try:
+        rows = st.sql(
+            "SELECT key, direction, lane, speed, emergency, strategy_text FROM annotations ORDER BY key"
+        ).to_pylist()
+    finally:
+        st.close()
+    agree = {cat: 0 for cat in schemas.CATEGORIES}
+    for r in rows:
+        for cat in schemas.CATEGORIES:
+            agree[cat] += int(r[cat] == truth[r["key"]]["commands"][cat])
+    echo("\nA few stored rows (model answer | the scene's own command):")
+    for r in rows[:4]:
+        gt = truth[r["key"]]["commands"]
+        echo(f"  {r['key']}")
+        for cat in schemas.CATEGORIES:
+            echo(f"    {cat:<9} {str(r[cat]):<18} | {gt[cat]}")
+        echo(f"    strategy: {r['strategy_text']}")
+    n = max(1, len(rows))
+    echo("\nAgreement with the scenes' own commands: "
+         + ", ".join(f"{cat} {agree[cat]}/{len(rows)}" for cat in schemas.CATEGORIES))
+    key = rows[0]["key"] if rows else "KEY"
+    echo("\nNext, try:")
+    echo(f'  realad query {store_dir} "SELECT speed, emergency, count(*) AS n FROM annotations GROUP BY ALL ORDER BY n DESC"')
+    echo(f"  realad show {store_dir} {key}")
+    echo(f"  realad stats {store_dir}")
+    echo(f"  ground truth per sample token: {root / GROUND_TRUTH_FILE}")
+    return {
+        "summary": summary,
+        "rows": len(rows),
+        "agreement": {cat: agree[cat] / n for cat in schemas.CATEGORIES},
+        "store": str(store_dir),
+        "root": str(root),
+    }
+
+
+def register(app) -> None:
+    """Add ``realad demo`` to the ``realad`` app."""
+    import typer
+
+    @app.command("demo")
+    def demo_cmd(
+        out: str = typer.Option("realad-demo", "--out", help="Folder for the generated dataset and the store."),
+        frames: int = typer.Option(24, "--frames", help="How many frames to generate and annotate."),
+        quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    ) -> None:
+        """Annotate generated driving scenes with the bundled demo model, end to end, offline."""
+        from annotate.backends import BackendError
+        from annotate.engine import AnnotateError
+
+        try:
+            run_demo(out, frames, progress=not quiet, echo=typer.echo)
+        except (AnnotateError, BackendError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
