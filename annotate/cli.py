@@ -112,6 +112,10 @@ def annotate_cmd(
         typer.echo(json.dumps(asdict(summary), default=str))
     else:
         typer.echo(summary.to_text())
+    if summary.processed and summary.data_errors == summary.processed:
+        typer.echo(f"error: none of the {summary.processed} frames could be annotated (see the `error` column, "
+                   f"e.g. `realad stats {store_dir}`)", err=True)
+        raise typer.Exit(1)
     if strict and not summary.ok:
         raise typer.Exit(1)
 

@@ -182,6 +182,13 @@ def test_cli_exit_codes_strict_and_store_mismatch(tmp_path, images, tiny_model):
     assert summary["processed"] == 2 and summary["invalid_final"] == 2
     r = _cli("annotate", *common, "--store", str(tmp_path / "st"), "--limit", "1", "--strict")
     assert r.returncode == 1, r.stderr  # a frame stayed invalid and the user asked for strictness
+    # nothing could be done (every image is unreadable): exit 1 even without --strict, rows recorded
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "a.jpg").write_bytes(b"not an image")
+    r = _cli("annotate", str(bad), "--model", tiny_model, "--store", str(tmp_path / "st-bad"), "--quiet")
+    assert r.returncode == 1 and "none of the 1 frames" in r.stderr
+    assert _rows(tmp_path / "st-bad")[0]["error"].startswith("cannot decode")
     r = _cli("annotate", *common, "--store", str(tmp_path / "st"), "--shard", "5/2")
     assert r.returncode == 2 and "shard" in r.stderr
     # a store made with another encoder is refused before any model is loaded
