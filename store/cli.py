@@ -24,6 +24,7 @@ from store.compaction import compact
 from store.errors import StoreError
 from store.manifest import SHARD_DIR
 from store.reader import Store, open_store
+from store.sidecar import listed_file
 from store.writer import parquet_options
 
 _SKIP_BAD = typer.Option(False, "--skip-bad", help="Leave out unreadable or foreign shards (each is reported on stderr).")
@@ -292,7 +293,7 @@ def store_stats(st: Store, *, top: int = 10) -> dict[str, Any]:
             f") GROUP BY 1, 2 ORDER BY count DESC, kind, message LIMIT {int(top)}", p)
         info = {**info, "stored_rows": info.pop("rows")}  # shadowed rows included; "rows" below are current
         sets.append({**info, **rates, "attempts": attempts, "commands": commands, "failures": failures})
-    listed = {s.path.name for s in st.shards}
+    listed = {s.path.name for s in st.shards} | {Path(f).name for f in map(listed_file, (s.entry for s in st.shards)) if f}
     folder = Path(st.root) / SHARD_DIR
     stray = sorted(n for n in (p.name for p in folder.iterdir()) if n not in listed) if folder.is_dir() else []
     shard_bytes = sum(s.path.stat().st_size for s in st.shards if s.path.exists())

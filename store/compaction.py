@@ -1,10 +1,11 @@
 """Rewrite a store without its shadowed rows (older answers for a (key, annotation set)).
 
 Shards that hold shadowed rows, and shards smaller than a row group (many small writes make
-DuckDB slow), are merged into new shards of up to ``rows_per_shard`` rows; other shards stay as
-they are. Order of the swap: write the new shards -> replace the manifest under the store lock
+DuckDB slow), are merged into new shards of up to ``rows_per_shard`` rows, each with its embedding
+sidecar (``store.sidecar``); other shards stay as they are. Order of the swap: write the new shards
+and their sidecars -> replace the manifest under the store lock
 (the rewritten entries replaced in place, entries that writers appended meanwhile kept after
-them) -> delete the old files. A crash at any step leaves a consistent store; readers that opened
+them) -> delete the old shards and sidecars. A crash at any step leaves a consistent store; readers that opened
 the old manifest keep working until the old files are deleted. Nothing but shadowed rows is dropped.
 Temp files that killed writers left behind (``.tmp-*``) are removed once they are an hour old
 (a live writer's temp file is younger than that).
@@ -26,6 +27,8 @@ from store.atomic import TEMP_PREFIX, TEMP_SUFFIX, atomic_write_parquet
 from store.errors import StoreError
 from store.manifest import SHARD_DIR, locked, read_manifest, utc_now, write_manifest
 from store.reader import Store
+from store.sidecar import COLUMN as SIDECAR_COLUMN
+from store.sidecar import listed_file, sidecar_file, write_sidecar
 from store.shards import Shard, load_contents
 from store.writer import parquet_options, set_infos, storage_table
 
@@ -78,7 +81,8 @@ def compact(root: str | os.PathLike, *, skip_bad: bool = False, rows_per_shard: 
               "skipped": contents.skipped, "removed_temp_files": removed_temps}
     if not rewrite:
         return {**report, "shards_after": report["shards_before"], "rows_after": report["rows_before"]}
-    new_entries = _write_merged(root, rewrite, shadowed, rows_per_shard, rows_per_row_group)
+    new_entries = _write_merged(root, rewrite, shadowed, contents.manifest.embedding_dim, rows_per_shard,
+                                rows_per_row_group)
     old = {s.file for s in rewrite}
     committed = False
     try:
@@ -95,14 +99,19 @@ def compact(root: str | os.PathLike, *, skip_bad: bool = False, rows_per_shard: 
             committed = True
     finally:
         if not committed:
-            for e in new_entries:
-                (root / e["file"]).unlink(missing_ok=True)
-    for s in rewrite:
-        s.path.unlink(missing_ok=True)
+            _remove(root, new_entries)
+    _remove(root, [s.entry for s in rewrite])
     return {**report, "shards_after": len(current.shards), "rows_after": sum(e["rows"] for e in current.shards)}
 
 
-def _write_merged(root: Path, shards: list[Shard], shadowed: dict[str, np.ndarray], rows_per_shard: int,
+def _remove(root: Path, entries: list[dict[str, Any]]) -> None:
+    """Delete the shards of manifest ``entries`` and their sidecars (named in the entry or by the shard)."""
+    for e in entries:
+        for file in {e["file"], sidecar_file(e["file"]), listed_file(e) or e["file"]}:
+            (root / file).unlink(missing_ok=True)
+
+
+def _write_merged(root: Path, shards: list[Shard], shadowed: dict[str, np.ndarray], dim: int, rows_per_shard: int,
                   rows_per_row_group: int) -> list[dict[str, Any]]:
     """Write the kept rows of ``shards`` (in order) as new shards; their manifest entries."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
@@ -116,9 +125,10 @@ def _write_merged(root: Path, shards: list[Shard], shadowed: dict[str, np.ndarra
         table = pa.concat_tables(pending, promote_options="default")
         name = f"{SHARD_DIR}/compact-{stamp}-{len(entries):06d}.parquet"
         path = atomic_write_parquet(table, root / name, overwrite=False, **parquet_options(table.schema, rows_per_row_group))
-        entries.append({"file": name, "rows": table.num_rows, "run_id": "compact", "run_ids": sorted(run_ids),
-                        "created_at": utc_now(), "size": path.stat().st_size,
-                        "sets": set_infos(table)[1]})
+        entry = {"file": name, "rows": table.num_rows, "run_id": "compact", "run_ids": sorted(run_ids),
+                 "created_at": utc_now(), "size": path.stat().st_size, "sets": set_infos(table)[1]}
+        entries.append(entry)  # listed before the sidecar exists, so a failure below removes both
+        entry["sidecar"] = write_sidecar(root, name, table.column(SIDECAR_COLUMN), dim)
         pending, buffered, run_ids = [], 0, set()
 
     try:
@@ -140,7 +150,6 @@ def _write_merged(root: Path, shards: list[Shard], shadowed: dict[str, np.ndarra
         if buffered:
             flush()
     except BaseException:
-        for e in entries:
-            (root / e["file"]).unlink(missing_ok=True)
+        _remove(root, entries)
         raise
     return entries

@@ -36,11 +36,12 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import torch
 from torch.utils.data import Dataset
 
 from store.errors import MissingKeysError
-from store.reader import Store, open_store
+from store.reader import open_store
 
 MISSING_POLICIES = ("error", "mask")
 DEFAULT_COLUMNS = ("strategy_embedding", "command_onehot", "command_index", "strategy_valid", "command_valid")
@@ -62,32 +63,10 @@ def _check_policy(missing: str) -> None:
         raise ValueError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
 
 
-def lookup_strategy_text(store: Store, keys: Sequence[str], annotation_set: str | None = None) -> np.ndarray:
-    """Strategy text of each key (object array, None where absent or invalid), same row choice as lookup.
-
-    ``Store.lookup`` serves numeric columns only; the text comes from the store's ``annotations``
-    view (newest row per key and set, the rule ``lookup`` uses), joined on the keys in one query.
-    """
-    sid = store.resolve_set(annotation_set)
-    out = np.full(len(keys), None, dtype=object)
-    if sid is None or not len(keys):
-        return out
-    con = store.connection()
-    name = f"_realad_text_keys_{os.getpid()}"
-    con.register(name, pa.table({"key": pa.array(list(keys), pa.string()), "pos": pa.array(np.arange(len(keys)))}))
-    try:
-        got = store.sql(f"SELECT q.pos, a.strategy_text FROM {name} AS q JOIN annotations AS a "
-                        "ON a.key = q.key AND a.annotation_set = ?", [sid])
-    finally:
-        con.unregister(name)
-    out[got.column("pos").to_numpy()] = got.column("strategy_text").to_numpy(zero_copy_only=False)
-    return out
-
-
 def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *, annotation_set: str | None = None,
                            missing: str = "error", columns: Sequence[str] = DEFAULT_COLUMNS) -> dict[str, Any]:
     """Look ``keys`` up in the store once and return the dataset's fields as arrays (row i = key i):
-    numpy arrays, and a ``pyarrow.StringArray`` for ``strategy_text``.
+    numpy arrays, and a ``pyarrow.LargeStringArray`` for ``strategy_text`` ("" where none).
 
     Always includes ``present``. Under ``missing="error"`` absent keys raise the store's
     :class:`store.MissingKeysError` (naming how many, the first few and the store) before any item is served.
@@ -96,11 +75,8 @@ def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *
     unknown = [c for c in columns if c not in FIELDS]
     if unknown:
         raise ValueError(f"unknown annotation field(s) {unknown}; available: {list(FIELDS)}")
-    numeric = [c for c in columns if c != "strategy_text"]
     with open_store(store_path) as store:
-        looked = store.lookup(list(keys), columns=numeric, missing=missing, annotation_set=annotation_set)
-        if "strategy_text" in columns:
-            texts = lookup_strategy_text(store, keys, annotation_set)
+        looked = store.lookup(list(keys), columns=list(columns), missing=missing, annotation_set=annotation_set)
     # the store's decoded Parquet pages would otherwise stay resident in Arrow's memory pool
     # (measured here with mimalloc: 4.5x the arrays' size instead of 1.3x)
     pa.default_memory_pool().release_unused()
@@ -109,7 +85,7 @@ def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *
         if name == "strategy_text":
             # one Arrow string array (offsets + bytes): no Python object per key for forked workers
             # to copy pages of, and no padding to the longest text as a numpy str array would have
-            out[name] = pa.array(["" if t is None else t for t in texts], pa.string())
+            out[name] = pc.fill_null(looked[name], "")
         else:
             out[name] = np.ascontiguousarray(looked[name], dtype=FIELDS[name])
     return out

@@ -49,7 +49,6 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from store.atomic import atomic_write_bytes, atomic_write_parquet
-from store.dataloader import lookup_strategy_text
 from store.reader import open_store
 
 FEATURES_DIR = "features"
@@ -293,11 +292,10 @@ class MemoryBuffer:
         if index not in INDEXES:
             raise ValueError(f"index must be one of {INDEXES}, got {index!r}")
         keys, feats = load_features(store_path, feature_set)
-        numeric = [c for c in columns if c != "strategy_text"]
         with open_store(store_path) as store:
-            looked = store.lookup(keys.tolist(), columns=numeric, missing="mask", annotation_set=annotation_set)
-            if "strategy_text" in columns:
-                looked["strategy_text"] = lookup_strategy_text(store, keys.tolist(), annotation_set)
+            looked = store.lookup(keys.tolist(), columns=list(columns), missing="mask", annotation_set=annotation_set)
+        if "strategy_text" in looked:  # object array (None where no text), indexed like the others
+            looked["strategy_text"] = looked["strategy_text"].to_numpy(zero_copy_only=False)
         pa.default_memory_pool().release_unused()
         present = looked.pop("present")
         unannotated = keys[~present].tolist()

@@ -3,11 +3,14 @@
 Opening reads the manifest and checks each listed shard's footer (never globbing the folder, so a
 half-written or foreign file is never seen) and writes nothing. The DuckDB connection is opened
 lazily and reopened in a forked child (DuckDB is not fork-safe); lookups use numpy arrays loaded
-once per annotation set, indexed by :class:`store.keyindex.KeyIndex`.
+once per annotation set, indexed by :class:`store.keyindex.KeyIndex`. Embeddings load from the
+shards' raw float32 sidecars (:mod:`store.sidecar`, a read cache) where those check out, else
+from the Parquet column; either way the values are the same.
 """
 from __future__ import annotations
 
 import os
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +23,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from schemas import CATEGORIES, ONEHOT_SIZE, PROB_SIZE
+from store import sidecar
+from store.arrays import fill
 from store.errors import AnnotationSetError, MissingKeysError, StoreError
-from store.keyindex import KeyIndex, arrow_to_fixed, key_width
+from store.keyindex import KeyIndex
 from store.manifest import MANIFEST_NAME, Manifest
 from store.shards import Shard, StoreContents, load_contents
 from store.views import create_views
@@ -51,7 +56,8 @@ _PACKED: dict[str, slice] = {
     "command_valid": slice(ONEHOT_SIZE + len(CATEGORIES) + 1, ONEHOT_SIZE + len(CATEGORIES) + 2),
 }
 _PACKED_WIDTH = ONEHOT_SIZE + len(CATEGORIES) + 2
-LOOKUP_COLUMNS: tuple[str, ...] = (*_SPECS, "key", "present")
+#: ``strategy_text`` comes back as a ``pyarrow.LargeStringArray`` (null where absent or no text).
+LOOKUP_COLUMNS: tuple[str, ...] = (*_SPECS, "strategy_text", "key", "present")
 
 
 def _packed_view(packed: np.ndarray, column: str) -> np.ndarray:
@@ -72,39 +78,17 @@ def _command_index(onehot: np.ndarray) -> np.ndarray:
     return idx
 
 
-def _fill(out: np.ndarray, chunk: pa.Array, mask: np.ndarray | None) -> None:
-    """Copy one Arrow column chunk (rows selected by ``mask``) into ``out``; nulls become zeros."""
-    n = len(chunk)
-    valid = np.ones(n, dtype=bool) if chunk.null_count == 0 else chunk.is_valid().to_numpy(zero_copy_only=False)
-    if pa.types.is_fixed_size_list(chunk.type):
-        width = chunk.type.list_size
-        # the child's data buffer as is (zero-copy); slots of null lists hold junk and are zeroed below
-        child = chunk.values
-        data = np.frombuffer(child.buffers()[1], dtype=child.type.to_pandas_dtype())
-        start = child.offset + chunk.offset * width
-        vals = data[start:start + n * width].reshape(n, width)
-    elif pa.types.is_list(chunk.type) or pa.types.is_large_list(chunk.type):
-        width = out.shape[1]
-        vals = np.zeros((n, width), dtype=out.dtype)
-        vals[valid] = pc.list_flatten(chunk).to_numpy(zero_copy_only=False).reshape(-1, width)
-    else:
-        vals = chunk.to_numpy(zero_copy_only=False)
-    if mask is not None:
-        vals, valid = vals[mask], valid[mask]
-    out[...] = vals
-    if not valid.all():
-        out[~valid] = 0
-
-
 @dataclass(frozen=True)
 class _Piece:
     """One row group of a shard: where its rows of the set go in the set's arrays."""
 
     path: Path
     row_group: int
+    start: int  # the row group's first row in the shard
     offset: int
     rows: int
     mask: np.ndarray | None  # which of the row group's rows belong to the set (None: all)
+    sidecar: Path | None  # the shard's checked embedding sidecar
 
 
 def _read_threads() -> int:
@@ -116,12 +100,15 @@ def _read_threads() -> int:
 class _SetArrays:
     """One annotation set's rows in numpy, in load order (manifest order, then row order)."""
 
-    def __init__(self, set_id: str, shards: list[Shard]) -> None:
+    def __init__(self, set_id: str, shards: list[Shard], report: Callable[[str], None] = warnings.warn) -> None:
+        """``report`` is told about each sidecar that failed while loading (its rows come from Parquet)."""
         self.set_id = set_id
+        self.report = report
         self.shards = [s for s in shards if s.sets.get(set_id)]
         self.rows = sum(s.sets[set_id] for s in self.shards)
         self.arrays: dict[str, np.ndarray] = {}
         self._index: KeyIndex | None = None
+        self._texts: pa.LargeStringArray | None = None
         self._pieces: list[_Piece] | None = None
 
     def pieces(self) -> list[_Piece]:
@@ -131,16 +118,18 @@ class _SetArrays:
             for shard in self.shards:
                 md = pq.ParquetFile(shard.path).metadata
                 mixed = shard.sets[self.set_id] != shard.rows
+                start = 0
                 for rg in range(md.num_row_groups):
                     mask = None
-                    n = md.row_group(rg).num_rows
+                    n = group_rows = md.row_group(rg).num_rows
                     if mixed:
                         col = pq.ParquetFile(shard.path).read_row_group(rg, columns=["annotation_set"]).column(0)
                         mask = pc.equal(col.cast(pa.string()), self.set_id).combine_chunks().to_numpy(zero_copy_only=False)
                         n = int(mask.sum())
                     if n:
-                        pieces.append(_Piece(shard.path, rg, offset, n, mask))
+                        pieces.append(_Piece(shard.path, rg, start, offset, n, mask, shard.sidecar))
                         offset += n
+                    start += group_rows
             if offset != self.rows:
                 raise StoreError(f"annotation set {self.set_id}: shards hold {offset} rows, the manifest records {self.rows}")
             self._pieces = pieces
@@ -170,24 +159,48 @@ class _SetArrays:
         if self._index is None:
             created = np.empty(self.rows, dtype=np.int64)
 
-            def read(p: _Piece) -> pa.Array:
-                _fill(created[p.offset:p.offset + p.rows], self._read(p, "created_at").cast(pa.int64()), p.mask)
-                return self.read_keys(p)
+            def read(p: _Piece) -> list[str]:
+                fill(created[p.offset:p.offset + p.rows], self._read(p, "created_at").cast(pa.int64()), p.mask)
+                return self.read_keys(p).cast(pa.string()).to_pylist()
 
-            keys = self.map(read)
-            width = key_width(keys)
-            fixed = np.empty(self.rows, dtype=f"S{width}")
-            for p, k in zip(self.pieces(), keys):
-                fixed[p.offset:p.offset + p.rows] = arrow_to_fixed(k, width)
-            del keys
+            keys = [k for part in self.map(read) for k in part]
             order = None if self.rows < 2 or bool((np.diff(created) >= 0).all()) else created
-            self._index = KeyIndex(fixed, order)
+            self._index = KeyIndex(keys, order)
+            del keys
             pa.default_memory_pool().release_unused()
         return self._index
 
+    def _load_piece(self, out: np.ndarray, p: _Piece, column: str) -> None:
+        """Fill the piece's slice of ``out``: embeddings from the sidecar when it has one, else Parquet."""
+        dest = out[p.offset:p.offset + p.rows]
+        if column == sidecar.COLUMN and p.sidecar is not None:
+            try:
+                if p.mask is None:
+                    sidecar.read_rows(p.sidecar, p.start, dest)
+                else:
+                    whole = np.empty((len(p.mask), dest.shape[1]), dtype=dest.dtype)
+                    sidecar.read_rows(p.sidecar, p.start, whole)
+                    dest[...] = whole[p.mask]
+                return
+            except (OSError, sidecar.SidecarError) as exc:
+                self.report(f"{p.sidecar.name}: {exc}; decoded {p.path.name} instead (same values, slower)")
+        fill(dest, self._read(p, column), p.mask)
+
     def _load(self, out: np.ndarray, column: str) -> None:
         """Fill ``out`` (rows of this set, load order) with a stored column, row groups in parallel."""
-        self.map(lambda p: _fill(out[p.offset:p.offset + p.rows], self._read(p, column), p.mask))
+        self.map(lambda p: self._load_piece(out, p, column))
+
+    def texts(self) -> pa.LargeStringArray:
+        """The whole set's strategy texts, one Arrow array (64-bit offsets: no 2 GB limit)."""
+        if self._texts is None:
+            def read(p: _Piece) -> pa.Array:
+                t = self._read(p, "strategy_text")
+                return (t if p.mask is None else t.filter(pa.array(p.mask))).cast(pa.large_string())
+
+            parts = self.map(read)
+            self._texts = pa.concat_arrays(parts) if parts else pa.array([], pa.large_string())
+            pa.default_memory_pool().release_unused()
+        return self._texts
 
     def packed(self) -> np.ndarray:
         """The (N, 18) int8 array of one-hot, command index and both validity flags (see _PACKED)."""
@@ -230,6 +243,7 @@ class Store:
         self._con: duckdb.DuckDBPyConnection | None = None
         self._con_pid: int | None = None
         self._sets: dict[str, _SetArrays] = {}
+        self._ids: list[str] | None = None
 
     # -- SQL ---------------------------------------------------------------------------------------
     def connection(self) -> duckdb.DuckDBPyConnection:
@@ -286,12 +300,15 @@ class Store:
         return out
 
     def _set_ids(self) -> list[str]:
-        seen: dict[str, None] = {}
-        for s in self.shards:
-            for sid, n in s.sets.items():
-                if n:
-                    seen.setdefault(sid)
-        return list(seen)
+        """The sets with rows, in first-seen order (computed once: the shards of a Store never change)."""
+        if self._ids is None:
+            seen: dict[str, None] = {}
+            for s in self.shards:
+                for sid, n in s.sets.items():
+                    if n:
+                        seen.setdefault(sid)
+            self._ids = list(seen)
+        return self._ids
 
     def _describe_sets(self) -> str:
         parts = []
@@ -306,14 +323,14 @@ class Store:
         Returns None for an empty store; :class:`AnnotationSetError` lists the sets otherwise.
         """
         ids = self._set_ids()
-        if annotation_set is None:
+        if annotation_set is None or annotation_set in ids:
+            if annotation_set is not None:
+                return annotation_set
             if len(ids) <= 1:
                 return ids[0] if ids else None
             raise AnnotationSetError(f"store {self.root} holds {len(ids)} annotation sets; choose one with "
                                      f"annotation_set=... / --annotation-set: {self._describe_sets()}")
         matches = [i for i in ids if i.startswith(annotation_set)]
-        if annotation_set in ids:
-            return annotation_set
         if len(matches) == 1:
             return matches[0]
         raise AnnotationSetError(f"annotation set {annotation_set!r} is {'ambiguous' if matches else 'not'} in store "
@@ -321,16 +338,24 @@ class Store:
 
     def _arrays(self, set_id: str) -> _SetArrays:
         if set_id not in self._sets:
-            self._sets[set_id] = _SetArrays(set_id, self.shards)
+            self._sets[set_id] = _SetArrays(set_id, self.shards, self._sidecar_failed)
         return self._sets[set_id]
+
+    def _sidecar_failed(self, note: str) -> None:
+        """A sidecar that passed the open-time check failed while loading: say so, once per note."""
+        note = f"{note} (in store {self.root})"
+        if note not in self.skipped:
+            self.skipped.append(note)
+            warnings.warn(note, stacklevel=2)
 
     # -- lookups -----------------------------------------------------------------------------------
     def lookup(self, keys: Sequence[str], columns: Sequence[str] | None = None, missing: str = "error",
-               annotation_set: str | None = None) -> dict[str, np.ndarray]:
+               annotation_set: str | None = None) -> dict[str, Any]:
         """Arrays for ``keys`` in their order: ``strategy_embedding`` float32 (N, D), ``command_onehot``
         int8 (N, 12), ``command_index`` int8 (N, 4) (index into ``schemas.OPTIONS[cat]``, -1 when
         invalid), ``strategy_valid`` / ``command_valid`` bool (N,), ``present`` bool (N,); optionally
-        ``command_probs``, ``*_attempts``, ``key``.
+        ``command_probs``, ``*_attempts``, ``key``, and ``strategy_text`` as a ``pyarrow.LargeStringArray``
+        (null where absent or no text; no Python object per key).
 
         ``missing="error"`` raises one :class:`MissingKeysError` for all absent keys;
         ``missing="mask"`` returns zeros for them and ``present`` False. The first call per set loads
@@ -352,7 +377,7 @@ class Store:
             rows, present = self._arrays(sid).index().find(keys)
         if missing == "error" and not present.all():
             self._raise_missing(keys, present, sid)
-        out: dict[str, np.ndarray] = {}
+        out: dict[str, Any] = {}
         absent = None if present.all() else ~present
         arrays = self._arrays(sid) if sid is not None else None
         if any(c in _PACKED for c in columns):
@@ -363,6 +388,11 @@ class Store:
         for col in columns:
             if col == "key":
                 out["key"] = np.asarray(keys, dtype=object)
+            elif col == "strategy_text":
+                if arrays is None:
+                    out[col] = pa.nulls(len(keys), pa.large_string())
+                else:
+                    out[col] = arrays.texts().take(pa.array(rows, mask=absent))
             elif col in _PACKED:
                 out[col] = np.ascontiguousarray(_packed_view(packed, col))
             elif col != "present":

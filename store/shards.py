@@ -3,12 +3,15 @@
 A listed shard is refused (with the file and the reason) when it is missing, has another size
 than the manifest records (truncated or replaced), is not Parquet, carries no realad schema
 metadata (a foreign file), or was written with a newer schema / another embedding size or encoder.
+A shard's embedding sidecar (``store.sidecar``) is checked too; one that cannot be used is only
+reported (warning + ``skipped``): the reader then decodes the Parquet column, same answers.
 With ``skip_bad`` the refused shards are reported in ``skipped`` and the rest is read; a corrupt
 manifest is then replaced by a scan of ``shards/`` (only whole files ever get a shard name there).
 """
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,18 +21,21 @@ import pyarrow.parquet as pq
 from schemas import META_EMBEDDING_DIM, META_ENCODER_ID, META_SCHEMA_VERSION, SCHEMA_VERSION
 from store.errors import BadShardError, StoreError, StoreMismatchError
 from store.manifest import MANIFEST_NAME, SHARD_DIR, Manifest, read_manifest
+from store.sidecar import SidecarError, check_sidecar
 from store.writer import SET_INFO_COLUMNS, set_infos
 
 
 @dataclass
 class Shard:
-    """One usable shard: its file (relative to the store), absolute path, rows, rows per set."""
+    """One usable shard: its file (relative to the store), absolute path, rows, rows per set, and its
+    checked embedding sidecar (None: decode the Parquet column)."""
 
     file: str
     path: Path
     rows: int
     sets: dict[str, int]
     entry: dict[str, Any] = field(default_factory=dict)
+    sidecar: Path | None = None
 
 
 @dataclass
@@ -137,9 +143,18 @@ def load_contents(root: str | os.PathLike, *, skip_bad: bool = False) -> StoreCo
     skipped: list[str] = []
     for entry in manifest.shards:
         try:
-            shards.append(check_shard(root, entry, manifest))
+            shard = check_shard(root, entry, manifest)
         except BadShardError as exc:
             if not skip_bad:
                 raise BadShardError(exc.file, f"{exc.reason} (in store {root}; --skip-bad / skip_bad=True reads the rest)") from exc
             skipped.append(str(exc))
+            continue
+        if "sidecar" in entry:
+            try:
+                shard.sidecar = check_sidecar(root, entry, shard.rows, manifest.embedding_dim)
+            except SidecarError as exc:
+                note = f"{exc} (in store {root}); lookups decode {shard.file} instead (same values, slower)"
+                warnings.warn(note, stacklevel=3)
+                skipped.append(note)
+        shards.append(shard)
     return StoreContents(manifest=manifest, shards=shards, skipped=skipped)

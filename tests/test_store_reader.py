@@ -103,7 +103,18 @@ def test_several_sets_need_a_choice(root):
     with pytest.raises(AnnotationSetError, match="not in store"):
         st.lookup(KEYS[:2], annotation_set="ffffffff")
     with pytest.raises(ValueError, match="cannot return"):
-        st.lookup(KEYS[:2], annotation_set=SID, columns=["strategy_text"])
+        st.lookup(KEYS[:2], annotation_set=SID, columns=["strategy_raw"])
+
+
+def test_lookup_serves_strategy_text_of_the_chosen_row(root):
+    st = open_store(root)
+    got = st.lookup(["tok0040", "tok0002", "nope", "straße/ß_1", "tok0001"], annotation_set=SID, missing="mask",
+                    columns=["strategy_text"])
+    assert isinstance(got["strategy_text"], pa.LargeStringArray)
+    assert got["strategy_text"].to_pylist() == ["Drive carefully near tok0040.", None, None,
+                                                "Drive carefully near straße/ß_1.", "Drive carefully near tok0001."]
+    other = st.lookup(["tok0001"], annotation_set=SID2, columns=["strategy_text"])  # the mixed shard's other set
+    assert other["strategy_text"].to_pylist() == ["Drive carefully near tok0001m2."]
 
 
 def test_coverage_and_annotation_sets(root):
@@ -158,19 +169,19 @@ def test_store_used_after_fork_reopens_its_connection(root):
     assert st._con_pid == os.getpid()
 
 
-def test_hash_collisions_fall_back_to_exact_keys(root, monkeypatch):
-    """A stand-in hash that sends every key to one bucket: answers must stay exact."""
-    monkeypatch.setattr(keyindex, "hash_fixed", lambda keys: np.zeros(keys.shape[0], dtype=np.uint64))
+def test_only_exact_keys_match(root):
+    """Keys that a fixed-width or hashed index could confuse with stored ones must stay absent."""
     st = open_store(root)
-    got = st.lookup(["tok0040", "nope", "tok0001"], annotation_set=SID, missing="mask")
-    assert got["present"].tolist() == [True, False, True]
-    np.testing.assert_array_equal(got["strategy_embedding"][[0, 2]],
-                                  np.stack([expected_embedding("tok0040", DIM), expected_embedding("tok0001", DIM)]))
+    ask = ["tok0040\x00", "tok004", "TOK0040", "tok0040 ", "tok0040" * 100, "straße/ß_1", b"tok0001", "strasse/ß_1"]
+    got = st.lookup(ask, annotation_set=SID, missing="mask")
+    assert got["present"].tolist() == [False, False, False, False, False, True, True, False]
+    np.testing.assert_array_equal(got["strategy_embedding"][[5, 6]],
+                                  np.stack([expected_embedding("straße/ß_1", DIM), expected_embedding("tok0001", DIM)]))
+    assert not got["strategy_embedding"][[0, 1, 2, 3, 4, 7]].any()
 
 
 def test_key_index_newest_wins_and_order(tmp_path):
-    fixed = np.array([b"a", b"b", b"a", b"c", b"b"], dtype="S8")
-    idx = keyindex.KeyIndex(fixed, order=np.array([5, 1, 3, 0, 2]))
+    idx = keyindex.KeyIndex(["a", "b", "a", "c", "b"], order=np.array([5, 1, 3, 0, 2]))
     rows, present = idx.find(["a", "b", "c", "d"])
     assert rows[:3].tolist() == [0, 4, 3] and present.tolist() == [True, True, True, False]
     assert len(idx) == 3 and idx.shadowed == 2

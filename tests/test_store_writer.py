@@ -57,9 +57,17 @@ def test_write_commits_whole_shard_with_manifest_entry(tmp_path):
     assert pf.schema_arrow.metadata[META_SCHEMA_VERSION] == str(SCHEMA_VERSION).encode()
     cols = {pf.metadata.row_group(0).column(i).path_in_schema: pf.metadata.row_group(0).column(i)
             for i in range(pf.metadata.num_columns)}
-    assert all(c.compression == "ZSTD" for c in cols.values())
+    vectors = {"strategy_embedding.list.element", "command_probs.list.element"}
+    assert all(c.compression == ("UNCOMPRESSED" if p in vectors else "ZSTD") for p, c in cols.items())
+    assert not any(cols[p].is_stats_set or cols[p].has_dictionary_page for p in vectors)
     assert cols["model_id"].has_dictionary_page and not cols["image_path"].has_dictionary_page
-    assert [p.name for p in (root / "shards").iterdir()] == ["part-r1-000000.parquet"]  # no temp file left
+    # the embedding sidecar: listed with its size, exactly rows x D float32, the stored values (zeros if null)
+    assert sorted(p.name for p in (root / "shards").iterdir()) == ["part-r1-000000.emb.f32", "part-r1-000000.parquet"]
+    side = entry["sidecar"]
+    assert side["file"] == "shards/part-r1-000000.emb.f32" and side["shape"] == [250, DIM]
+    assert side["size"] == (root / side["file"]).stat().st_size == 250 * DIM * 4
+    raw = np.fromfile(root / side["file"], dtype="<f4").reshape(250, DIM)
+    np.testing.assert_array_equal(raw, np.stack([expected_embedding(k, DIM) for k in keys(0, 250)]))
 
 
 def test_write_accepts_row_dicts_and_skips_empty(tmp_path):
