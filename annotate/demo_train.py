@@ -251,7 +251,7 @@ def train(args: argparse.Namespace) -> dict:
     t_start = time.time()
     size = ModelSize()
     work = Path(tempfile.mkdtemp(prefix="realad-demo-train-"))
-    prior_stages: list[str] = []
+    prior_stages: list[dict] = []
     if args.continue_from:
         log(f"continuing from {args.continue_from}")
         prior_stages = json.loads((Path(args.continue_from) / "training.json").read_text())["stages"]
@@ -311,9 +311,14 @@ def train(args: argparse.Namespace) -> dict:
     model.to(torch.float16).save_pretrained(out_dir)
     processor.save_pretrained(out_dir)
     shutil.rmtree(work, ignore_errors=True)
-    stage = (f"python -m annotate.demo_train --seed {args.seed} --scenes {args.scenes} --steps {args.steps} "
-             f"--batch-size {args.batch_size} --lr {args.lr} --render-size {args.render_size[0]} {args.render_size[1]}")
-    stages = prior_stages + [stage + (f" --continue-from {args.continue_from}" if args.continue_from else "")]
+    command = (f"python -m annotate.demo_train --seed {args.seed} --scenes {args.scenes} --steps {args.steps} "
+               f"--batch-size {args.batch_size} --lr {args.lr} --render-size {args.render_size[0]} {args.render_size[1]}"
+               + (f" --continue-from {args.continue_from}" if args.continue_from else "") + f" --out {args.out}")
+    stages = prior_stages + [{
+        "command": command,
+        "minutes": round((time.time() - t_start) / 60, 2),
+        "final_train_loss_last_100": round(float(np.mean(history[-100:])), 4),
+    }]
     figures = {
         "stages": stages,
         "seed": args.seed,
@@ -336,7 +341,7 @@ def train(args: argparse.Namespace) -> dict:
     log("measuring held-out agreement through the hf backend")
     figures["heldout"] = heldout_quality(out_dir, args.eval_frames)
     (out_dir / "training.json").write_text(json.dumps(figures, indent=2) + "\n")
-    (out_dir / "TRAINING.md").write_text(training_md(figures, args))
+    (out_dir / "TRAINING.md").write_text(training_md(figures))
     log(json.dumps(figures, indent=2))
     return figures
 
@@ -352,10 +357,15 @@ def heldout_quality(model_dir: Path, frames: int) -> dict:
     return {"frames": frames, "constrained_agreement": {k: round(v, 4) for k, v in agreement(choices, scene_list).items()}}
 
 
-def training_md(fig: dict, args: argparse.Namespace) -> str:
-    """The model card of the demo model: how it was made, and how well it does."""
+def training_md(fig: dict) -> str:
+    """The model card of the demo model (from its ``training.json``): how it was made, how well it does."""
     agree = fig["heldout"]["constrained_agreement"]
-    cmd = "\n    ".join(fig["stages"])
+    cmd = "\n    ".join(st["command"] for st in fig["stages"])
+    stage_rows = "\n".join(
+        f"| {i + 1} | `{st['command']}` | {st['minutes']} | {st['final_train_loss_last_100']} |"
+        for i, st in enumerate(fig["stages"])
+    )
+    total = round(sum(st["minutes"] for st in fig["stages"]), 1)
     return f"""# The bundled demo model
 
 A tiny **Qwen2-VL** (`Qwen2VLForConditionalGeneration`, {fig['parameters']:,} parameters, weights stored in
@@ -369,15 +379,21 @@ the whole pipeline with answers that make sense. It knows nothing about real roa
 
     {cmd}
 
-({'stages run one after the other; ' if len(fig['stages']) > 1 else ''}writes this folder: weights, config, processor, tokenizer, chat template, `training.json`, this file).
+({'stages run one after the other, each continuing from the folder the previous one wrote; the last one ' if len(fig['stages']) > 1 else ''}writes the model folder: weights, config, processor, tokenizer, chat template, `training.json`, this file).
+
+| stage | command | minutes (rendering + training) | final loss (last 100 steps) |
+|---|---|---|---|
+{stage_rows}
+
+Total: {total} minutes on a 2-core CPU shared with other jobs (so timings vary by 2-3x).
 
 | | |
 |---|---|
 | seed | {fig['seed']} |
-| training scenes | {fig['scenes']} (seeds {scenes.TRAIN_SEED_BASE}..{scenes.TRAIN_SEED_BASE + fig['scenes'] - 1}), rendered at {fig['render_size'][0]}x{fig['render_size'][1]} |
-| steps x batch | {fig['steps']} x {fig['batch_size']} (prompt mix {PROMPT_WEIGHTS}) |
+| last stage: training scenes | {fig['scenes']} (seeds {scenes.TRAIN_SEED_BASE}..{scenes.TRAIN_SEED_BASE + fig['scenes'] - 1}), rendered at {fig['render_size'][0]}x{fig['render_size'][1]} |
+| last stage: steps x batch | {fig['steps']} x {fig['batch_size']} (prompt mix {PROMPT_WEIGHTS}) |
 | optimiser | AdamW, lr {fig['lr']}, warm-up 5 %, cosine to 5 %, clip 1.0 |
-| minutes | {fig['data_minutes']} rendering + {fig['train_minutes']} training ({fig['total_minutes']} total, {fig['threads']} threads, shared 2-core CPU) |
+| last stage: minutes | {fig['data_minutes']} rendering + {fig['train_minutes']} training ({fig['threads']} threads) |
 | final loss | {fig['final_train_loss_last_100']} (mean of the last 100 steps); per prompt after training: {fig['final_loss_per_prompt']} |
 | sizes | {fig['sizes']} |
 | input | 1600x900 frames -> 224x112 pixels (`max_pixels` {fig['max_pixels']}), 32 image tokens |

@@ -50,13 +50,13 @@ def test_constrained_agreement_per_category(constrained_choices, frames):
 
 
 def test_rare_options_are_recognised(constrained_choices, frames):
-    """Not just the majority class: the frames that need a brake, a lane change or a turn get it."""
-    for cat, opt in [("emergency", "EMERGENCY_BRAKE"), ("lane", "CHANGE_LANE_LEFT"), ("direction", "LEFT_TURN"),
-                     ("direction", "RIGHT_TURN"), ("speed", "ACCELERATE")]:
-        idx = [i for i, s in enumerate(frames) if s.commands[cat] == opt]
-        if idx:
-            hit = sum(constrained_choices[i][cat] == opt for i in idx)
-            assert hit >= 0.75 * len(idx), (cat, opt, hit, len(idx))
+    """Not just the majority class: where a scene needs a brake, a park, a lane change, a turn or a
+    speed other than DECELERATE, the model says so in most cases (pooled: each option has few frames)."""
+    default = {"direction": "CONTINUE_STRAIGHT", "lane": "KEEP_LANE", "speed": "DECELERATE", "emergency": "NO_ACTION"}
+    cases = [(i, cat) for i, s in enumerate(frames) for cat in schemas.CATEGORIES if s.commands[cat] != default[cat]]
+    assert len(cases) >= 15
+    hit = sum(constrained_choices[i][cat] == frames[i].commands[cat] for i, cat in cases)
+    assert hit >= 0.8 * len(cases), (hit, len(cases))
 
 
 def test_images_routed_to_their_own_frames(backend, frames, constrained_choices):
