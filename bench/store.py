@@ -9,10 +9,12 @@ subprocess so its resident memory is its own.
 1. write: ``StoreWriter.write`` of 100k-row chunks vs ``pyarrow.parquet.write_table`` of the same
    chunks (defaults), and vs ``write_table`` with the writer's own Parquet options (so the cost of
    the encoding and of the writer's bookkeeping can be told apart). Target >= 0.8x the bare rate.
+   The writer's time includes its embedding sidecars and every fsync (their share is reported).
 2. open: ``open_store`` + first ``lookup`` of 256 keys (the point a dataloader can serve); seconds
    and the RSS increase vs the size of the arrays a lookup serves. Targets < 10 s, < 1.5x.
 3. lookup: random batches of 256 keys, ``Store.lookup`` (default columns) vs numpy fancy indexing of
-   the same stored arrays with precomputed rows. Targets >= 0.5x and >= 500,000 samples/s.
+   contiguous copies of the same stored arrays (each column lookup returns) with precomputed rows.
+   Targets >= 0.5x and >= 500,000 samples/s.
 4. nearest: ``MemoryBuffer.nearest`` top-1 over 1,000,000 x 256 features (100k with ``--quick``),
    one query and a batch of 64, vs a bare numpy matmul + argmax on the same normalised matrix and
    vs faiss ``IndexFlatIP`` when faiss is installed. Target <= 1.2x the bare time. Approximate
@@ -40,6 +42,7 @@ import pyarrow.parquet as pq
 
 from schemas import ALL_COMBINATIONS, CATEGORIES, OPTIONS, annotation_schema, format_command, onehot
 from store import StoreWriter, open_store
+from store.reader import DEFAULT_LOOKUP_COLUMNS
 from store.memory import MemoryBuffer, add_features, normalise_rows
 from store.writer import parquet_options
 
@@ -157,6 +160,15 @@ def phase_write(work: Path, rows: int, dim: int) -> dict:
     nbytes = sum(c.nbytes for c in chunks)
     opts = parquet_options(chunks[0].schema, 65536)
     t_bare = t_opts = t_ours = float("inf")
+    t_fsync = [0.0]
+    real_fsync = os.fsync
+
+    def timed_fsync(fd: int) -> None:
+        t = time.perf_counter()
+        real_fsync(fd)
+        t_fsync[0] += time.perf_counter() - t
+
+    sizes = {}
     for r in range(3):  # interleaved; the first StoreWriter store is kept for the next phases
         out = [work / f"bare{r}", work / f"opts{r}", work / ("store" if r == 0 else f"store{r}")]
         for d in out[:2]:
@@ -164,12 +176,22 @@ def phase_write(work: Path, rows: int, dim: int) -> dict:
         t_bare = min(t_bare, timed(lambda: [pq.write_table(c, out[0] / f"{i}.parquet") for i, c in enumerate(chunks)]))
         t_opts = min(t_opts, timed(lambda: [pq.write_table(c, out[1] / f"{i}.parquet", **opts) for i, c in enumerate(chunks)]))
         writer = StoreWriter(out[2], embedding_dim=dim, encoder_id=ENCODER, run_id="bench")
-        t_ours = min(t_ours, timed(lambda: [writer.write(c) for c in chunks]))
+        t_fsync[0] = 0.0
+        os.fsync = timed_fsync
+        try:
+            t = timed(lambda: [writer.write(c) for c in chunks])
+        finally:
+            os.fsync = real_fsync
+        if t < t_ours:
+            t_ours, fsync_share = t, t_fsync[0]
+        sizes = {k: sum(p.stat().st_size for p in d.rglob("*.parquet")) / 2**20 for k, d in zip(("bare", "opts"), out)}
         for d in out if r else out[:2]:
             shutil.rmtree(d)
-    size = sum(p.stat().st_size for p in (work / "store").rglob("*.parquet"))
-    return {"rows": rows, "table_mb": nbytes / 2**20, "store_mb": size / 2**20,
-            "t_bare": t_bare, "t_bare_opts": t_opts, "t_ours": t_ours}
+    shard_dir = work / "store" / "shards"
+    size = sum(p.stat().st_size for p in shard_dir.glob("*.parquet"))
+    side = sum(p.stat().st_size for p in shard_dir.glob("*.emb.f32"))
+    return {"rows": rows, "table_mb": nbytes / 2**20, "store_mb": size / 2**20, "sidecar_mb": side / 2**20,
+            "bare_mb": sizes["bare"], "t_bare": t_bare, "t_bare_opts": t_opts, "t_ours": t_ours, "t_fsync": fsync_share}
 
 
 def phase_open(work: Path, rows: int, dim: int, batches: int) -> dict:
@@ -185,9 +207,10 @@ def phase_open(work: Path, rows: int, dim: int, batches: int) -> dict:
     t_ready = time.perf_counter() - t0
     rss1, peak = rss_mb()
     arrays_mb = rows * (4 * dim + 12 + 2) / 2**20  # embedding, one-hot, two flags: what lookup serves
-    assert first["present"].all()
+    assert first["present"].all() and not st.skipped, st.skipped  # every sidecar was used
     sid = st.resolve_set(None)
-    stored = {c: st._arrays(sid).array(c, dim) for c in ("strategy_embedding", "command_onehot", "strategy_valid", "command_valid")}
+    # contiguous arrays (the embedding matrix already is; the small columns are copied out of the packed array)
+    stored = {c: np.ascontiguousarray(st._arrays(sid).array(c, dim)) for c in DEFAULT_LOOKUP_COLUMNS}
     t_ours, t_np = timed_pair(lambda: [st.lookup(q) for q in queries],
                               lambda: [{c: a[r] for c, a in stored.items()} for r in rows_idx])
     # where lookup's time goes (for the report): the key index alone
@@ -281,8 +304,9 @@ def report(w: dict, o: dict, nb: dict, dim: int) -> None:
                  f"{nb[f'ours_{tag}'] / nb[f'faiss_{tag}']:.2f}x", "(info)", None)
     print(f"{'metric':<42}{'ours':>16}{'baseline':>16}{'ratio':>9}{'target':>14}  result")
     print("\n".join(lines))
-    print(f"\nwrite: table {w['table_mb']:,.0f} MB in memory -> store {w['store_mb']:,.0f} MB on disk; "
-          f"bare {w['t_bare']:.2f} s, bare+writer options {w['t_bare_opts']:.2f} s, StoreWriter {w['t_ours']:.2f} s")
+    print(f"\nwrite: table {w['table_mb']:,.0f} MB in memory -> shards {w['store_mb']:,.0f} MB + embedding sidecars "
+          f"{w['sidecar_mb']:,.0f} MB on disk (bare write_table: {w['bare_mb']:,.0f} MB); bare {w['t_bare']:.2f} s, "
+          f"bare+writer options {w['t_bare_opts']:.2f} s, StoreWriter {w['t_ours']:.2f} s of which fsync {w['t_fsync']:.2f} s")
     print(f"open: open_store {o['t_open']:.2f} s, ready {o['t_ready']:.2f} s, peak RSS {o['peak_mb']:,.0f} MB")
     print(f"memory buffer: add_features {nb['t_add']:.2f} s, MemoryBuffer.open {nb['t_mopen']:.2f} s")
     for kind in ("faiss-ivf", "faiss-hnsw"):
