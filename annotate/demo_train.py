@@ -414,7 +414,7 @@ scenes (seeds from {scenes.HELDOUT_SEED_BASE}), through the ordinary `hf` backen
 | {agree['direction']:.1%} | {agree['lane']:.1%} | {agree['speed']:.1%} | {agree['emergency']:.1%} |
 
 Free mode, regeneration, strategy validity, per-option recall and a majority baseline:
-`python -m bench.demo_quality` (figures of the shipped model are in the project's benchmark notes).
+`python -m bench.demo_quality` (its figures for the shipped model are appended below when measured).
 
 ## What the scenes teach
 
