@@ -1,7 +1,9 @@
 """Train the bundled demo model: a tiny Qwen2-VL that reads synthetic scenes (``annotate.scenes``).
 
-Run ``python -m annotate.demo_train`` (about 20 minutes on 2 CPU cores) to rebuild
-``annotate/demo_model/`` from scratch, deterministically from ``--seed``:
+One run builds (or, with ``--continue-from``, continues) the model, deterministically from
+``--seed``. The shipped ``annotate/demo_model/`` took three runs, about 40 minutes in all on a
+shared 2-core CPU; their exact commands are in its ``TRAINING.md`` (one run with the defaults is
+only the first stage). Each run:
 
 1. a corpus of the paper's prompts, the 81 canonical command answers and reference strategies of
    generated scenes trains the byte-level BPE tokenizer; :func:`annotate.tiny.build_tiny_vlm`
