@@ -7,6 +7,7 @@ from typing import List, Optional
 import typer
 
 import prompts as prompt_registry
+from annotate.sources.cli import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION, options_from_flags
 
 app = typer.Typer(
     name="realad",
@@ -54,7 +55,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 @app.command("annotate")
 def annotate_cmd(
     root: str = typer.Argument(..., help="Dataset root (nuScenes root, Bench2Drive root, image folder, or manifest file)."),
-    source: str = typer.Option("folder", "--source", "-s", help="nuscenes | bench2drive | folder | manifest."),
+    source: str = SOURCE_OPTION,
     model: str = typer.Option(..., "--model", "-m", help="Local model folder, cached hub id, or 'demo' (the bundled demo model)."),
     store_dir: str = typer.Option(..., "--store", help="Store folder (created if absent)."),
     backend: str = typer.Option("hf", "--backend", "-b", help="hf | minicpm-v2.5 | qwen-vl-chat."),
@@ -71,8 +72,10 @@ def annotate_cmd(
     frames_per_shard: int = typer.Option(256, "--frames-per-shard", help="Frames per committed store shard."),
     no_resume: bool = typer.Option(False, "--no-resume", help="Annotate frames again even if the store has them (newest wins)."),
     retry_errors: bool = typer.Option(False, "--retry-errors", help="Annotate again the stored frames that had a data error."),
-    version: Optional[str] = typer.Option(None, "--version", help="nuScenes version (v1.0-mini, v1.0-trainval, ...)."),
-    split: Optional[str] = typer.Option(None, "--split", help="nuScenes scene split: comma-separated scene names or a file of them."),
+    version: Optional[str] = VERSION_OPTION,
+    split: Optional[str] = SPLIT_OPTION,
+    read_anno: bool = READ_ANNO_OPTION,
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Resume past unreadable shards of the store (they are reported)."),
     device: str = typer.Option("auto", "--device", help="cpu | cuda | cuda:N | auto."),
     dtype: str = typer.Option("auto", "--dtype", help="auto | float32 | bfloat16 | float16."),
     attn_implementation: Optional[str] = typer.Option(None, "--attn-implementation", help="e.g. sdpa, flash_attention_2, eager."),
@@ -92,7 +95,7 @@ def annotate_cmd(
     from annotate.engine import AnnotateConfig, parse_shard, run_annotate
 
     try:
-        source_options = {k: v for k, v in {"version": version, "split": split}.items() if v is not None}
+        source_options = options_from_flags(version, split, read_anno)
         backend_options = {"device": device, "dtype": dtype, "attn_implementation": attn_implementation,
                            "max_pixels": max_pixels, "max_new_tokens": max_new_tokens,
                            "temperature": temperature, "top_p": top_p}
@@ -103,6 +106,7 @@ def annotate_cmd(
             shard=parse_shard(shard) if shard else None, frames_per_shard=frames_per_shard, resume=not no_resume,
             retry_errors=retry_errors, source_options=source_options, backend_options=backend_options,
             image_workers=image_workers, strict=strict, progress=not quiet, trust_remote_code=trust_remote_code,
+            skip_bad=skip_bad,
         )
         summary = run_annotate(cfg)
     except _user_errors() as exc:

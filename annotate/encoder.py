@@ -8,12 +8,12 @@ is a cosine similarity.
 """
 from __future__ import annotations
 
-import hashlib
-import os
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from annotate.identity import folder_id
 
 DEFAULT = "default"
 DEFAULT_ENCODER_ID = "sentence-transformers/all-MiniLM-L6-v2"
@@ -21,23 +21,6 @@ DEFAULT_ENCODER_ID = "sentence-transformers/all-MiniLM-L6-v2"
 
 class EncoderError(RuntimeError):
     """The encoder cannot be found or loaded."""
-
-
-def _local_id(path: Path) -> str:
-    """A stable id for a local encoder folder: its name and a digest of its config files.
-
-    The absolute path is deliberately left out: the same encoder mounted at another place on
-    another machine must give the same id, or resume and shared stores would break.
-    """
-    h = hashlib.sha256()
-    for name in sorted(os.listdir(path)):
-        p = path / name
-        if p.is_file() and p.suffix in {".json", ".txt"}:
-            h.update(name.encode())
-            h.update(p.read_bytes())
-        elif p.is_file():  # weights: name and size are enough to tell versions apart cheaply
-            h.update(f"{name}:{p.stat().st_size}".encode())
-    return f"local:{path.name}@{h.hexdigest()[:12]}"
 
 
 def encoder_path(spec: str) -> Path:
@@ -59,7 +42,7 @@ def encoder_path(spec: str) -> Path:
 
 def encoder_id_for(spec: str) -> str:
     """The id an encoder will record, known without loading its weights (resume needs it early)."""
-    return DEFAULT_ENCODER_ID if spec == DEFAULT else _local_id(encoder_path(spec))
+    return DEFAULT_ENCODER_ID if spec == DEFAULT else folder_id(encoder_path(spec))
 
 
 class TextEncoder:

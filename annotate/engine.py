@@ -52,6 +52,7 @@ class AnnotateConfig:
     frames_per_shard: int = 256
     resume: bool = True
     retry_errors: bool = False
+    skip_bad: bool = False  # resume past unreadable shards of the store (reported by the store)
     source_options: dict = field(default_factory=dict)
     backend_options: dict = field(default_factory=dict)
     image_workers: int = 4
@@ -152,13 +153,11 @@ class _Prompts:
         self.parse_command: Callable = parse.parse_command_probs if self.mode == "probs" else parse.parse_command
 
 
-def _row_base(cfg: AnnotateConfig, pr: _Prompts, set_id: str, encoder_id: str, run_id: str) -> dict:
-    return {
-        "annotation_set": set_id, "model_id": cfg.model, "backend": cfg.backend, "command_mode": cfg.command_mode,
-        "strategy_prompt_id": pr.strategy.id, "strategy_prompt_sha256": pr.strategy.sha256,
-        "command_prompt_id": pr.command.id, "command_prompt_sha256": pr.command.sha256,
-        "encoder_id": encoder_id, "run_id": run_id,
-    }
+def _set_identity(cfg: AnnotateConfig, pr: _Prompts, encoder_id: str, model_key: str) -> dict[str, str]:
+    return schemas.set_identity(
+        model_id=cfg.model, model_key=model_key, backend=cfg.backend, command_mode=cfg.command_mode,
+        strategy_prompt_id=pr.strategy.id, strategy_prompt_sha256=pr.strategy.sha256,
+        command_prompt_id=pr.command.id, command_prompt_sha256=pr.command.sha256, encoder_id=encoder_id)
 
 
 def _frame_row(base: dict, frame, strat: _Task | None, cmd: _Task | None, error: str | None) -> dict:
@@ -248,15 +247,20 @@ class _Runner:
         return strat, cmd
 
 
-def annotation_set_for(cfg: AnnotateConfig, encoder_id: str) -> str:
-    """The annotation set a run of ``cfg`` writes (what resume matches stored rows against)."""
-    return _annotation_set(cfg, _Prompts(cfg), encoder_id)
+def set_identity_for(cfg: AnnotateConfig, encoder_id: str) -> dict[str, str]:
+    """The set columns (and ``annotation_set`` id) a run of ``cfg`` writes in every row; resume
+    matches stored rows against that id."""
+    return _set_identity(cfg, _Prompts(cfg), encoder_id, _model_key(cfg))
 
 
-def _annotation_set(cfg: AnnotateConfig, pr: _Prompts, encoder_id: str) -> str:
-    return schemas.annotation_set_id(model_id=cfg.model, strategy_prompt_sha256=pr.strategy.sha256,
-                                     command_prompt_sha256=pr.command.sha256, command_mode=cfg.command_mode,
-                                     encoder_id=encoder_id)
+def _model_key(cfg: AnnotateConfig) -> str:
+    from annotate.backends import BackendError
+    from annotate.identity import model_identity
+
+    try:
+        return model_identity(cfg.model)
+    except BackendError as exc:
+        raise AnnotateError(str(exc)) from exc
 
 
 def _select_frames(cfg: AnnotateConfig, set_id: str, summary: RunSummary) -> list:
@@ -275,9 +279,9 @@ def _select_frames(cfg: AnnotateConfig, set_id: str, summary: RunSummary) -> lis
         frames = [f for f in frames if shard_of(f.key, n) == i]
     summary.frames_total = len(frames)
     if cfg.resume and Path(cfg.store).exists():
-        todo = set(store.pending(cfg.store, [f.key for f in frames], set_id))
+        todo = set(store.pending(cfg.store, [f.key for f in frames], set_id, skip_bad=cfg.skip_bad))
         if cfg.retry_errors:
-            todo |= set(_errored_keys(cfg.store, set_id))
+            todo |= set(_errored_keys(cfg.store, set_id, cfg.skip_bad))
         summary.skipped_done = len(frames) - len(todo)
         frames = [f for f in frames if f.key in todo]
     if cfg.limit is not None:
@@ -285,22 +289,25 @@ def _select_frames(cfg: AnnotateConfig, set_id: str, summary: RunSummary) -> lis
     return frames
 
 
-def _errored_keys(store_path: str, set_id: str) -> list[str]:
+def _errored_keys(store_path: str, set_id: str, skip_bad: bool) -> list[str]:
     import store
 
-    with store.open_store(store_path) as st:
+    with store.open_store(store_path, skip_bad=skip_bad) as st:
         t = st.sql("SELECT key FROM annotations WHERE annotation_set = $s AND error IS NOT NULL", {"s": set_id})
     return t.column("key").to_pylist()
 
 
-def _write_run_record(cfg: AnnotateConfig, summary: RunSummary, encoder_desc: dict) -> None:
+def _write_run_record(cfg: AnnotateConfig, summary: RunSummary, status: str, extra: dict | None = None) -> None:
+    """``STORE/runs/<run_id>.json``: the run's configuration and summary, written when the run starts
+    (status ``running``; a crashed run is left so) and replaced when it ends (``finished``)."""
     from store.atomic import atomic_write_bytes
 
     runs = Path(cfg.store) / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    record = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
-              "summary": asdict(summary), "encoder": encoder_desc,
-              "finished_at": _dt.datetime.now(_dt.timezone.utc).isoformat()}
+    record = {"status": status,
+              "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+              "summary": asdict(summary), **(extra or {}),
+              "updated_at": _dt.datetime.now(_dt.timezone.utc).isoformat()}
     atomic_write_bytes(runs / f"{summary.run_id}.json", json.dumps(record, indent=2, default=str).encode())
 
 
@@ -328,12 +335,15 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None) -> RunSumma
         encoder_id = encoder.id if encoder is not None else encoder_id_for(cfg.encoder)
     except EncoderError as exc:
         raise AnnotateError(str(exc)) from exc
-    set_id = _annotation_set(cfg, pr, encoder_id)
+    identity = _set_identity(cfg, pr, encoder_id, _model_key(cfg))
+    set_id = identity["annotation_set"]
     run_id = cfg.run_id or new_run_id()
     summary = RunSummary(run_id=run_id, annotation_set=set_id)
     frames = _select_frames(cfg, set_id, summary)
     if not frames:
         summary.elapsed_s = time.monotonic() - t0
+        if Path(cfg.store).exists():
+            _write_run_record(cfg, summary, "finished")
         return summary
 
     if not cfg.progress:  # quiet runs (cluster logs, tests): no weight-loading bars either
@@ -352,7 +362,8 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None) -> RunSumma
                               batch_size=cfg.batch_size, **cfg.backend_options)
     if cfg.command_mode == "constrained" and not backend.supports_constrained:
         raise AnnotateError(f"backend {cfg.backend!r} cannot constrain decoding; use --command-mode free or probs")
-    base = _row_base(cfg, pr, set_id, encoder.id, run_id)
+    base = dict(identity, run_id=run_id)
+    _write_run_record(cfg, summary, "running", {"encoder": encoder.describe(), "backend": dict(backend.settings)})
     runner = _Runner(cfg, backend, pr, summary)
     progress = Progress(len(frames), enabled=cfg.progress)
     stats = {"valid_first_try": 0, "regenerations": 0, "invalid_final": 0, "data_errors": 0}
@@ -390,7 +401,7 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None) -> RunSumma
     progress.close()
     summary.elapsed_s = time.monotonic() - t0
     summary.frames_per_s = summary.processed / summary.elapsed_s if summary.elapsed_s > 0 else 0.0
-    _write_run_record(cfg, summary, encoder.describe())
+    _write_run_record(cfg, summary, "finished", {"encoder": encoder.describe(), "backend": dict(backend.settings)})
     return summary
 
 
@@ -433,5 +444,5 @@ def _count(row: dict, s: RunSummary) -> None:
     s.invalid_final += (not sv) or (not cv)
 
 
-__all__ = ["AnnotateConfig", "RunSummary", "AnnotateError", "run_annotate", "annotation_set_for", "shard_of", "parse_shard",
+__all__ = ["AnnotateConfig", "RunSummary", "AnnotateError", "run_annotate", "set_identity_for", "shard_of", "parse_shard",
            "derive_seed", "new_run_id", "COMMAND_MODES"]

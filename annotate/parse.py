@@ -282,6 +282,14 @@ _MENTION_RE: dict[str, re.Pattern[str]] = {
         r"(?<![A-Za-z0-9])(?:" + "|".join(_mention_pattern(o) for o in OPTIONS[cat]) + r")(?![A-Za-z0-9])")
     for cat in CATEGORIES
 }
+#: The same in any case, for a value that was itself written in prose case ("Left Turn or Right Turn"):
+#: then a second option written the same way is a second option, not an explanation.
+_LOOSE_MENTION_RE: dict[str, re.Pattern[str]] = {
+    cat: re.compile(
+        r"(?<![A-Za-z0-9])(?:" + "|".join("[ _-]".join(o.split("_")) for o in OPTIONS[cat]) + r")(?![A-Za-z0-9])",
+        re.IGNORECASE)
+    for cat in CATEGORIES
+}
 _NO_LABELS = f"no command labels found (expected lines like '{LABELS[CATEGORIES[0]]}: {OPTIONS[CATEGORIES[0]][0]}')"
 _VALUE_SPAN = 400  # characters after a label searched for its value (the value line is cut there)
 
@@ -312,7 +320,9 @@ def _read_value(cat: str, segment: str) -> tuple[str | None, str | None]:
         others = [LABELS[c] for c in _OPTION_CATS[opt] if c != cat]
         where = f"an option of {', '.join(others)}" if others else "an option of the probability prompt only"
         return None, f"{label}: {opt} is {where}, not of {label} ({', '.join(OPTIONS[cat])})"
-    named = {_option_name(x.group(0)) for x in _MENTION_RE[cat].finditer(line, m.end())} - {opt}
+    written = line[m.start("opt"):m.end("opt")]
+    mentions = _MENTION_RE[cat] if written.isupper() else _LOOSE_MENTION_RE[cat]
+    named = {_option_name(x.group(0)) for x in mentions.finditer(line, m.end())} - {opt}
     if named:
         return None, f"{label}: names more than one option ({', '.join([opt, *sorted(named)])})"
     return opt, None

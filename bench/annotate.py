@@ -34,7 +34,7 @@ import prompts
 import schemas
 from annotate.backends import get_backend
 from annotate.encoder import load_encoder
-from annotate.engine import AnnotateConfig, annotation_set_for, run_annotate
+from annotate.engine import AnnotateConfig, run_annotate, set_identity_for
 
 
 def make_frames(folder: Path, n: int, seed: int = 0) -> list[Path]:
@@ -99,10 +99,7 @@ def resume_bench(encoder, n_keys: int, work: Path, model: str) -> float:
             f.write(f"v1/Clip_{i // 1000:04d}_{i % 1000},img/{i}.jpg\n")
     store = work / "resume-store"
     cfg = AnnotateConfig(root=str(manifest), store=str(store), model=model, source="manifest", progress=False)
-    set_id = annotation_set_for(cfg, encoder.id)
-    base = dict(source="manifest", annotation_set=set_id, model_id=model, backend="hf", command_mode="free",
-                strategy_prompt_id="paper_strategy", strategy_prompt_sha256="-", command_prompt_id="paper_command",
-                command_prompt_sha256="-", encoder_id=encoder.id, run_id="bench")
+    base = dict(set_identity_for(cfg, encoder.id), source="manifest", run_id="bench")
     writer = StoreWriter(store, embedding_dim=encoder.dim, encoder_id=encoder.id, run_id="bench")
     chunk = 50_000
     for s in range(0, n_keys, chunk):

@@ -26,6 +26,8 @@ from schemas.annotation import (
     COLUMNS,
     annotation_schema,
     annotation_set_id,
+    set_identity,
+    SET_COLUMNS,
     rows_to_table,
     COLUMN_NAMES,
     Column,

@@ -53,7 +53,7 @@ COLUMNS: tuple[Column, ...] = (
     Column("meta", _t(pa.string()), True, "JSON object of what else the source knows about the frame (scene, timestamp, clip, ...)."),
     # identity of the annotation set
     Column("annotation_set", _t(_DICT), False,
-           "Id of the annotation set: hash of model_id, both prompt sha256s, command_mode and encoder_id. One row per (key, annotation_set) on read."),
+           "Id of the annotation set: hash of the model's identity (folder name and config digest, or hub id), backend, both prompt sha256s, command_mode and encoder_id. One row per (key, annotation_set) on read."),
     Column("model_id", _t(_DICT), False, "The VLM: local path or hub id as given by the user."),
     Column("backend", _t(_DICT), False, "Backend that ran the VLM (`hf`, `minicpm-v2.5`, `qwen-vl-chat`, ...)."),
     Column("command_mode", _t(_SMALL_DICT), False, "`free` (one-hot prompt), `constrained` (decoding restricted to valid answers) or `probs` (probability prompt)."),
@@ -114,11 +114,37 @@ def schema_embedding_dim(schema: pa.Schema) -> int:
     raise ValueError("schema records no embedding size")
 
 
-def annotation_set_id(*, model_id: str, strategy_prompt_sha256: str, command_prompt_sha256: str,
+#: The columns that identify an annotation set (the store's manifest keeps them per set id).
+SET_COLUMNS: tuple[str, ...] = (
+    "model_id", "backend", "command_mode", "strategy_prompt_id", "strategy_prompt_sha256",
+    "command_prompt_id", "command_prompt_sha256", "encoder_id",
+)
+
+
+def annotation_set_id(*, model_key: str, backend: str, strategy_prompt_sha256: str, command_prompt_sha256: str,
                       command_mode: str, encoder_id: str) -> str:
-    """Stable id of an annotation set; rows of one set are interchangeable answers for a key."""
-    blob = json.dumps([model_id, strategy_prompt_sha256, command_prompt_sha256, command_mode, encoder_id])
+    """Stable id of an annotation set; rows of one set are interchangeable answers for a key.
+
+    ``model_key`` is the model's location-free identity (``annotate.identity.model_identity``), not
+    the path as typed, so ``/models/x`` and ``/models/x/`` (or the same model mounted elsewhere)
+    are one set and resume works across machines.
+    """
+    blob = json.dumps([model_key, backend, strategy_prompt_sha256, command_prompt_sha256, command_mode, encoder_id])
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def set_identity(*, model_id: str, model_key: str, backend: str, command_mode: str, strategy_prompt_id: str,
+                 strategy_prompt_sha256: str, command_prompt_id: str, command_prompt_sha256: str,
+                 encoder_id: str) -> dict[str, str]:
+    """The :data:`SET_COLUMNS` of a row plus its ``annotation_set`` id: what every writer puts in each row."""
+    fields = dict(model_id=model_id, backend=backend, command_mode=command_mode,
+                  strategy_prompt_id=strategy_prompt_id, strategy_prompt_sha256=strategy_prompt_sha256,
+                  command_prompt_id=command_prompt_id, command_prompt_sha256=command_prompt_sha256,
+                  encoder_id=encoder_id)
+    fields["annotation_set"] = annotation_set_id(
+        model_key=model_key, backend=backend, strategy_prompt_sha256=strategy_prompt_sha256,
+        command_prompt_sha256=command_prompt_sha256, command_mode=command_mode, encoder_id=encoder_id)
+    return fields
 
 
 _DEFAULTS: dict[str, Any] = {

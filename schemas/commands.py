@@ -110,13 +110,15 @@ def probs_vector(probs: Mapping[str, Mapping[str, float]]) -> np.ndarray:
 def probs_to_choices(probs: Mapping[str, Mapping[str, float]]) -> dict[str, str]:
     """Argmax choice per category over the one-hot vocabulary (:data:`OPTIONS`).
 
-    ``STOP`` (probability prompt only) has no one-hot slot, so the speed argmax is taken over
-    ACCELERATE / DECELERATE / MAINTAIN_SPEED; the full distribution stays in ``command_probs``.
-    Ties go to the earlier option in canonical order.
+    ``STOP`` (probability prompt only) has no one-hot slot; a stop is a deceleration to zero, so its
+    probability counts toward ``DECELERATE`` before the argmax (never toward ACCELERATE by a tie).
+    The full distribution stays in ``command_probs``. Ties go to the earlier option in canonical order.
     """
     out = {}
     for cat in CATEGORIES:
         opts = OPTIONS[cat]
         vals = [float(probs[cat][o]) for o in opts]
+        if cat == "speed":
+            vals[opts.index("DECELERATE")] += float(probs[cat].get("STOP", 0.0))
         out[cat] = opts[int(np.argmax(vals))]
     return out

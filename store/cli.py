@@ -288,8 +288,8 @@ def store_stats(st: Store, *, top: int = 10) -> dict[str, Any]:
         failures = one(
             "SELECT kind, message, count(*) AS count FROM ("
             " SELECT 'error' AS kind, error AS message FROM stats_current WHERE annotation_set = $s AND error IS NOT NULL"
-            " UNION ALL SELECT 'strategy', strategy_error FROM stats_current WHERE annotation_set = $s AND NOT strategy_valid"
-            " UNION ALL SELECT 'command', command_error FROM stats_current WHERE annotation_set = $s AND NOT command_valid"
+            " UNION ALL SELECT 'strategy', strategy_error FROM stats_current WHERE annotation_set = $s AND strategy_error IS NOT NULL"
+            " UNION ALL SELECT 'command', command_error FROM stats_current WHERE annotation_set = $s AND command_error IS NOT NULL"
             f") GROUP BY 1, 2 ORDER BY count DESC, kind, message LIMIT {int(top)}", p)
         info = {**info, "stored_rows": info.pop("rows")}  # shadowed rows included; "rows" below are current
         sets.append({**info, **rates, "attempts": attempts, "commands": commands, "failures": failures})

@@ -12,20 +12,16 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow as pa
 
-from schemas import ALL_COMBINATIONS, CATEGORIES, annotation_set_id, format_command, onehot, rows_to_table
+from schemas import ALL_COMBINATIONS, CATEGORIES, format_command, onehot, rows_to_table, set_identity
 
 ENCODER = "test/encoder"
 
 
 def set_fields(model_id: str = "test/model", command_mode: str = "free", encoder_id: str = ENCODER) -> dict[str, Any]:
     """The columns that identify an annotation set, with its id."""
-    fields = {"model_id": model_id, "backend": "hf", "command_mode": command_mode,
-              "strategy_prompt_id": "paper_strategy", "strategy_prompt_sha256": "s" * 64,
-              "command_prompt_id": "paper_command", "command_prompt_sha256": "c" * 64, "encoder_id": encoder_id}
-    fields["annotation_set"] = annotation_set_id(
-        model_id=model_id, strategy_prompt_sha256=fields["strategy_prompt_sha256"],
-        command_prompt_sha256=fields["command_prompt_sha256"], command_mode=command_mode, encoder_id=encoder_id)
-    return fields
+    return set_identity(model_id=model_id, model_key=model_id, backend="hf", command_mode=command_mode,
+                        strategy_prompt_id="paper_strategy", strategy_prompt_sha256="s" * 64,
+                        command_prompt_id="paper_command", command_prompt_sha256="c" * 64, encoder_id=encoder_id)
 
 
 def _seed(key: str, salt: str) -> int:

@@ -80,6 +80,7 @@ def test_free_mode_keeps_every_attempt_seed_and_reason(tmp_path, images, tiny_mo
     assert s.invalid_final == 6 and s.regenerations == 6 * 2 * 2
     record = json.loads((Path(cfg.store) / "runs" / f"{s.run_id}.json").read_text())
     assert record["summary"]["processed"] == 6 and record["config"]["model"] == tiny_model
+    assert record["status"] == "finished" and record["encoder"]["id"] == encoder.id
 
     # the same arguments again (resume off) reproduce every answer, sampled ones included
     s2 = run_annotate(_cfg(images, tmp_path / "store2", tiny_model), encoder=encoder)
@@ -119,6 +120,13 @@ def test_resume_limit_and_annotation_sets(tmp_path, images, tiny_model, encoder)
     assert s2.skipped_done == 2 and s2.processed == 4
     s3 = run_annotate(_cfg(images, st, tiny_model, max_attempts=1), encoder=encoder)
     assert s3.processed == 0 and s3.skipped_done == 6 and s3.shards == 0
+    # the same model typed another way, or mounted elsewhere, is the same annotation set
+    import shutil
+
+    moved = shutil.copytree(tiny_model, tmp_path / "elsewhere" / Path(tiny_model).name)
+    for spelling in (tiny_model + "/", str(moved)):
+        again = run_annotate(_cfg(images, st, spelling, max_attempts=1), encoder=encoder)
+        assert again.processed == 0 and again.annotation_set == s1.annotation_set, spelling
     assert len(_rows(st, "annotations_all")) == 6  # nothing annotated twice
     # another command mode is another annotation set: nothing of it is done yet
     s4 = run_annotate(_cfg(images, st, tiny_model, max_attempts=1, command_mode="constrained", limit=1),
@@ -174,7 +182,7 @@ def _cli(*args, **kw):
 
 
 def test_cli_exit_codes_strict_and_store_mismatch(tmp_path, images, tiny_model):
-    common = [str(images), "--model", tiny_model, "--device", "cpu", "--max-new-tokens", "8", "--quiet",
+    common = [str(images), "--source", "folder", "--model", tiny_model, "--device", "cpu", "--max-new-tokens", "8", "--quiet",
               "--max-attempts", "1"]
     r = _cli("annotate", *common, "--store", str(tmp_path / "st"), "--limit", "2", "--json")
     assert r.returncode == 0, r.stderr
@@ -186,7 +194,7 @@ def test_cli_exit_codes_strict_and_store_mismatch(tmp_path, images, tiny_model):
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "a.jpg").write_bytes(b"not an image")
-    r = _cli("annotate", str(bad), "--model", tiny_model, "--store", str(tmp_path / "st-bad"), "--quiet")
+    r = _cli("annotate", str(bad), "--source", "folder", "--model", tiny_model, "--store", str(tmp_path / "st-bad"), "--quiet")
     assert r.returncode == 1 and "none of the 1 frames" in r.stderr
     assert _rows(tmp_path / "st-bad")[0]["error"].startswith("cannot decode")
     r = _cli("annotate", *common, "--store", str(tmp_path / "st"), "--shard", "5/2")
@@ -217,7 +225,7 @@ def test_sigkill_then_rerun_annotates_every_frame_exactly_once(tmp_path, tiny_mo
     for i in range(12):
         Image.new("RGB", (64, 64), (i * 20, 50, 200 - i * 10)).save(root / f"f{i:02d}.png")
     st = tmp_path / "store"
-    args = ["annotate", str(root), "--model", tiny_model, "--store", str(st), "--device", "cpu",
+    args = ["annotate", str(root), "--source", "folder", "--model", tiny_model, "--store", str(st), "--device", "cpu",
             "--max-new-tokens", "24", "--max-attempts", "2", "--batch-size", "2", "--frames-per-shard", "2",
             "--quiet"]
     env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
@@ -296,3 +304,27 @@ def test_remote_code_backend_needs_the_flag_and_cannot_constrain(tmp_path, image
     with pytest.raises(AnnotateError, match="cannot constrain"):
         run_annotate(_cfg(images, tmp_path / "s2", minicpm_standin, backend="minicpm-v2.5", trust_remote_code=True,
                           command_mode="constrained", backend_options={"device": "cpu"}), encoder=encoder)
+
+
+def test_probs_mode_stores_probabilities_and_their_argmax(tmp_path, minicpm_standin, encoder):
+    from annotate import parse
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    for i in range(6):
+        Image.new("RGB", (48, 48), ((i * 67) % 256, (i * 31) % 256, 90)).save(root / f"f{i}.png")
+    cfg = _cfg(root, tmp_path / "store", minicpm_standin, backend="minicpm-v2.5", trust_remote_code=True,
+               command_mode="probs", max_attempts=2, backend_options={"device": "cpu"})
+    run_annotate(cfg, encoder=encoder)
+    rows = _rows(cfg.store)
+    assert len(rows) == 6
+    for r in rows:
+        assert r["command_valid"] and r["command_prompt_id"] == "paper_command_probs"
+        parsed = parse.parse_command_probs(r["command_raw"][-1])
+        np.testing.assert_allclose(r["command_probs"], schemas.probs_vector(parsed.probs), atol=1e-6)
+        choices = {c: r[c] for c in schemas.CATEGORIES}
+        assert choices == schemas.probs_to_choices(parsed.probs)
+        assert r["command_onehot"] == schemas.onehot(choices).tolist()
+        slot = {s: i for i, s in enumerate(schemas.PROB_SLOTS)}
+        for cat in schemas.CATEGORIES:  # the stored argmax really is the most probable option
+            assert r["command_probs"][slot[(cat, r[cat])]] >= 0.8

@@ -141,6 +141,8 @@ VALID_COMMANDS = {
     "chatter before and after": f"Sure, here are the commands for this scene:\n\n{CANON}\n\nDrive safely!",
     "text after the value": CANON.replace("DECELERATE", "DECELERATE (pedestrian ahead)"),
     "prose mentioning an option word": CANON.replace("NO_ACTION", "NO_ACTION (no need to brake or park)"),
+    "capitals value, prose naming another option": CANON.replace(
+        "LEFT_TURN", "LEFT_TURN (a right turn is not allowed here)"),
     "value on the next line": CANON.replace("Speed Control: ", "Speed Control:\n"),
     "equals sign": CANON.replace("Lane Management:", "Lane Management ="),
     "full-width colon": CANON.replace("Speed Control:", "Speed Control\uff1a"),
@@ -209,6 +211,10 @@ INVALID_COMMANDS = {
                                      ["Speed Control", "names more than one option"]),
     "two options, lower-case underscored": (_replace_line("lane", "Lane Management: keep_lane, change_lane_left"),
                                             ["Lane Management", "names more than one option"]),
+    "two options in prose case": (_replace_line("direction", "Direction Control: Left Turn or Right Turn"),
+                                  ["Direction Control", "names more than one option", "LEFT_TURN, RIGHT_TURN"]),
+    "two options in lower case": (_replace_line("direction", "Direction Control: left turn, not right turn"),
+                                  ["Direction Control", "names more than one option"]),
     "two lines disagree": (CANON + "\nSpeed Control: ACCELERATE",
                            ["Speed Control", "more than once with different options", "DECELERATE, ACCELERATE"]),
     "alias line disagrees": (CANON + "\nPrimary Direction Control: RIGHT_TURN",
@@ -303,10 +309,10 @@ def test_probs_valid_forms(answer):
     np.testing.assert_array_equal(r.onehot, schemas.onehot(r.choices))
 
 
-def test_probs_values_and_argmax_skip_stop():
+def test_probs_values_and_argmax_count_stop_as_deceleration():
     r = parse_command_probs(PAPER_PROBS)
     assert r.probs == PROBS
-    # STOP (0.4) has no one-hot slot: speed's argmax is over the other three
+    # STOP (0.4) has no one-hot slot; it counts toward DECELERATE (0.3): 0.7 wins
     assert r.choices == {"direction": "CONTINUE_STRAIGHT", "lane": "KEEP_LANE", "speed": "DECELERATE",
                          "emergency": "NO_ACTION"}
     assert parse_command_probs(VALID_PROBS["numeric strings"]).probs == PROBS

@@ -95,16 +95,20 @@ def _probs(**speed):
     return base
 
 
-def test_probs_to_choices_argmax_ignores_stop():
+def test_probs_to_choices_counts_stop_as_deceleration():
+    # STOP 0.4 + DECELERATE 0.2 = 0.6 beats MAINTAIN_SPEED 0.3
     assert schemas.probs_to_choices(_probs()) == {
-        "direction": "CONTINUE_STRAIGHT", "lane": "KEEP_LANE", "speed": "MAINTAIN_SPEED", "emergency": "NO_ACTION"}
-    # even when STOP holds almost everything, the choice is among the one-hot options
-    assert schemas.probs_to_choices(_probs(ACCELERATE=0.0, DECELERATE=0.02, MAINTAIN_SPEED=0.01, STOP=0.97))["speed"] \
+        "direction": "CONTINUE_STRAIGHT", "lane": "KEEP_LANE", "speed": "DECELERATE", "emergency": "NO_ACTION"}
+    # a confident STOP must never come out as ACCELERATE (the first option, by a tie of zeros)
+    assert schemas.probs_to_choices(_probs(ACCELERATE=0.0, DECELERATE=0.0, MAINTAIN_SPEED=0.0, STOP=1.0))["speed"] \
         == "DECELERATE"
+    # STOP does not help a deceleration that loses anyway
+    assert schemas.probs_to_choices(_probs(ACCELERATE=0.7, DECELERATE=0.1, MAINTAIN_SPEED=0.1, STOP=0.1))["speed"] \
+        == "ACCELERATE"
 
 
 def test_probs_to_choices_ties_go_to_the_earlier_option():
-    tie = _probs(ACCELERATE=0.3, DECELERATE=0.3, MAINTAIN_SPEED=0.3, STOP=0.1)
+    tie = _probs(ACCELERATE=0.35, DECELERATE=0.3, MAINTAIN_SPEED=0.35, STOP=0.0)
     tie["lane"] = {"KEEP_LANE": 0.2, "CHANGE_LANE_LEFT": 0.4, "CHANGE_LANE_RIGHT": 0.4}
     got = schemas.probs_to_choices(tie)
     assert got["speed"] == "ACCELERATE"
@@ -241,7 +245,7 @@ def test_every_column_is_documented_once():
     assert set(annotation._DEFAULTS) <= set(schemas.COLUMN_NAMES)
 
 
-_SET_ARGS = dict(model_id="m", strategy_prompt_sha256="s" * 64, command_prompt_sha256="c" * 64,
+_SET_ARGS = dict(model_key="m", backend="hf", strategy_prompt_sha256="s" * 64, command_prompt_sha256="c" * 64,
                  command_mode="free", encoder_id="e")
 
 
@@ -258,6 +262,17 @@ def test_annotation_set_id_changes_with_each_input(field):
 
 
 def test_annotation_set_id_does_not_confuse_shifted_fields():
-    a = schemas.annotation_set_id(**{**_SET_ARGS, "model_id": "ab", "encoder_id": "c"})
-    b = schemas.annotation_set_id(**{**_SET_ARGS, "model_id": "a", "encoder_id": "bc"})
+    a = schemas.annotation_set_id(**{**_SET_ARGS, "model_key": "ab", "encoder_id": "c"})
+    b = schemas.annotation_set_id(**{**_SET_ARGS, "model_key": "a", "encoder_id": "bc"})
     assert a != b
+
+
+def test_set_identity_carries_the_set_columns_and_its_id():
+    ident = schemas.set_identity(model_id="/models/x/", model_key="local:x@abc", backend="hf", command_mode="free",
+                                 strategy_prompt_id="paper_strategy", strategy_prompt_sha256="s" * 64,
+                                 command_prompt_id="paper_command", command_prompt_sha256="c" * 64, encoder_id="e")
+    assert set(ident) == set(schemas.SET_COLUMNS) | {"annotation_set"}
+    assert ident["model_id"] == "/models/x/"  # the user's spelling is kept for people to read
+    assert ident["annotation_set"] == schemas.annotation_set_id(
+        model_key="local:x@abc", backend="hf", strategy_prompt_sha256="s" * 64, command_prompt_sha256="c" * 64,
+        command_mode="free", encoder_id="e")

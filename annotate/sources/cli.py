@@ -12,20 +12,31 @@ import typer
 from annotate.sources import SOURCES, SourceError, open_source
 
 
+# The source flags, declared once: `realad frames` and `realad annotate` take the same ones.
+SOURCE_OPTION = typer.Option(..., "--source", "-s", help=f"One of: {', '.join(SOURCES)}.")
+VERSION_OPTION = typer.Option(None, "--version", help="nuscenes: table folder, e.g. v1.0-trainval (default v1.0-mini).")
+SPLIT_OPTION = typer.Option(None, "--split", help="nuscenes: official split name (train, val, mini_train, ...), a file "
+                            "with one scene name per line, or a comma-separated list of scene names.")
+READ_ANNO_OPTION = typer.Option(False, "--read-anno", help="bench2drive: add speed, commands, ... from each frame's "
+                                "gzip JSON to meta (slower).")
+
+
+def options_from_flags(version: Optional[str], split: Optional[str], read_anno: bool) -> Dict[str, Any]:
+    """The keyword options of ``open_source`` that the flags above set (unset flags are left out)."""
+    given = (("version", version), ("split", split), ("read_anno", read_anno or None))
+    return {k: v for k, v in given if v is not None}
+
+
 def register(app: typer.Typer) -> None:
     """Add ``realad frames`` to the ``realad`` app."""
 
     @app.command("frames")
     def frames_cmd(
         root: str = typer.Argument(..., help="Dataset root (the manifest file for --source manifest)."),
-        source: str = typer.Option(..., "--source", "-s", help=f"One of: {', '.join(SOURCES)}."),
-        version: Optional[str] = typer.Option(None, "--version", help="nuscenes: table folder, e.g. v1.0-trainval "
-                                                                       "(default v1.0-mini)."),
-        split: Optional[str] = typer.Option(None, "--split", help="nuscenes: official split name (train, val, "
-                                            "mini_train, ...), a file with one scene name per line, or a "
-                                            "comma-separated list of scene names."),
-        read_anno: bool = typer.Option(False, "--read-anno", help="bench2drive: add speed, commands, ... from "
-                                                                  "each frame's gzip JSON to meta (slower)."),
+        source: str = SOURCE_OPTION,
+        version: Optional[str] = VERSION_OPTION,
+        split: Optional[str] = SPLIT_OPTION,
+        read_anno: bool = READ_ANNO_OPTION,
         limit: Optional[int] = typer.Option(None, "--limit", min=0, help="Stop after this many frames."),
     ) -> None:
         """Print one JSON object per frame: key, image_path (absolute), source, meta.
@@ -33,10 +44,8 @@ def register(app: typer.Typer) -> None:
         Problems (frames skipped, images missing) go to stderr, followed by their count.
         Exit status 2 when the source cannot be opened or read.
         """
-        given = (("version", version), ("split", split), ("read_anno", read_anno or None))
-        options: Dict[str, Any] = {k: v for k, v in given if v is not None}
         try:
-            src = open_source(source, root, **options)
+            src = open_source(source, root, **options_from_flags(version, split, read_anno))
             for frame in itertools.islice(src.frames(), limit):
                 typer.echo(json.dumps({"key": frame.key, "image_path": frame.image_path, "source": frame.source,
                                        "meta": frame.meta}, default=str))

@@ -41,6 +41,28 @@ def is_command_prompt(prompt: str) -> bool:
     return "Direction Control" in prompt
 
 
+def is_probs_prompt(prompt: str) -> bool:
+    return "probability" in prompt
+
+
+_PROB_LABELS = {"Direction Control": "Primary Direction Control"}
+
+
+def probs_answer(command: str) -> str:
+    """The probability prompt's JSON for a chosen command: 0.85 on each chosen option (STOP gets a share)."""
+    import json
+
+    chosen = dict(line.split(": ") for line in command.splitlines())
+    out = {}
+    for label, opts in _OPTIONS:
+        opts = opts + (("STOP",) if label == "Speed Control" else ())
+        rest = round(0.15 / (len(opts) - 1), 4)
+        dist = {o: (0.85 if o == chosen[label] else rest) for o in opts}
+        dist[chosen[label]] = round(1 - rest * (len(opts) - 1), 4)
+        out[_PROB_LABELS.get(label, label)] = dist
+    return "```json\n" + json.dumps(out, indent=2) + "\n```"
+
+
 def mean_colour(image) -> torch.Tensor:
     """Mean RGB of a PIL image, in [0, 1]."""
     rgb = image.convert("RGB").resize((16, 16))
@@ -60,14 +82,15 @@ class AnswerHead(nn.Module):
             scores, answers = scores[: len(COMMANDS)], COMMANDS
         else:
             scores, answers = scores[len(COMMANDS) :], STRATEGIES
+        fmt = probs_answer if is_probs_prompt(prompt) and is_command_prompt(prompt) else (lambda a: a)
         if not do_sample:
-            return answers[int(scores.argmax())]
+            return fmt(answers[int(scores.argmax())])
         probs = torch.softmax(scores / max(temperature, 1e-5), dim=-1)
         order = torch.argsort(probs, descending=True)
         keep = torch.cumsum(probs[order], 0) - probs[order] < top_p
         kept = order[keep]
         pick = kept[torch.multinomial(probs[kept] / probs[kept].sum(), 1)]
-        return answers[int(pick)]
+        return fmt(answers[int(pick)])
 
 
 def truncate(text: str, tokenizer, max_new_tokens: int) -> str:
