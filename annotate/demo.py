@@ -89,6 +89,13 @@ def write_demo_dataset(root: Path, frames: int) -> list[str]:
     return tokens
 
 
+DEMO_MARKER = ".realad-demo"
+
+
+class DemoError(ValueError):
+    """The demo cannot run as asked (e.g. --out names a folder it did not make)."""
+
+
 def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=print) -> dict:
     """Build the dataset, annotate it into ``out/store``, print what happened; returns the figures."""
     from annotate.engine import AnnotateConfig, run_annotate
@@ -98,9 +105,15 @@ def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=p
         raise ValueError(f"--frames must be at least 1, got {frames}")
     out = Path(out).resolve()
     root, store_dir = out / "nuscenes", out / "store"
+    marker = out / DEMO_MARKER
+    if out.exists() and any(out.iterdir()) and not marker.exists():
+        # only a folder this command made is ever cleared: `--out .` in a repo must not delete anything
+        raise DemoError(f"{out} exists and was not made by `realad demo`; give an empty or new folder to --out")
     for p in (root, store_dir):  # a demo folder is regenerated as a whole, never mixed with an old one
         if p.exists():
             shutil.rmtree(p)
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text("made by `realad demo`; the command may clear nuscenes/ and store/ here when run again\n")
     echo(f"writing {frames} generated front-camera frames as a nuScenes v1.0-mini layout in {root}")
     write_demo_dataset(root, frames)
     truth = json.loads((root / GROUND_TRUTH_FILE).read_text())

@@ -126,3 +126,15 @@ def test_realad_demo_end_to_end(tmp_path):
     agree = sum(r[c] == truth[r["key"]]["commands"][c] for r in rows for c in schemas.CATEGORIES)
     assert agree >= 0.8 * 4 * len(rows)
     assert "realad query" in res.output and "realad show" in res.output
+
+
+def test_realad_demo_refuses_a_folder_it_did_not_make(tmp_path):
+    from typer.testing import CliRunner
+
+    from annotate.cli import app
+
+    (tmp_path / "store").mkdir()
+    (tmp_path / "store" / "precious.txt").write_text("user data")
+    res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--frames", "2", "--quiet"])
+    assert res.exit_code == 2 and "was not made by `realad demo`" in res.output
+    assert (tmp_path / "store" / "precious.txt").read_text() == "user data"  # nothing deleted
