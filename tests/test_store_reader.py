@@ -180,6 +180,16 @@ def test_only_exact_keys_match(root):
     assert not got["strategy_embedding"][[0, 1, 2, 3, 4, 7]].any()
 
 
+def test_hash_collisions_never_return_a_wrong_row(root, monkeypatch):
+    """A stand-in hash that sends every key to one slot: answers must stay exact."""
+    monkeypatch.setattr(keyindex, "key_hashes", lambda keys: np.zeros(len(keys), dtype=np.int64))
+    st = open_store(root)
+    got = st.lookup(["tok0040", "nope", "tok0001", "tok0040\x00", "straße/ß_1"], annotation_set=SID, missing="mask")
+    assert got["present"].tolist() == [True, False, True, False, True]
+    np.testing.assert_array_equal(got["strategy_embedding"][[0, 2, 4]],
+                                  np.stack([expected_embedding(k, DIM) for k in ("tok0040", "tok0001", "straße/ß_1")]))
+
+
 def test_key_index_newest_wins_and_order(tmp_path):
     idx = keyindex.KeyIndex(["a", "b", "a", "c", "b"], order=np.array([5, 1, 3, 0, 2]))
     rows, present = idx.find(["a", "b", "c", "d"])
