@@ -4,10 +4,16 @@ Layout of a store folder::
 
     STORE/manifest.json      the manifest (replaced atomically; readers trust only its file list)
     STORE/.lock              fcntl lock file; writers hold it exclusively while updating the manifest
-    STORE/shards/*.parquet   the shards
+    STORE/shards/*.parquet   the shards (the source of truth; DuckDB reads these)
+    STORE/shards/*.emb.f32   per shard, its embeddings as raw float32: a derived read cache for
+                             lookups (``store.sidecar``), named in the shard's entry under "sidecar"
 
 Readers never glob the folder: a shard exists for them once the manifest lists it, and it is listed
-only after it was written whole. Stray files (temp files, foreign Parquet) are ignored.
+only after it and its sidecar were written whole. Stray files (temp files, foreign Parquet, unlisted
+sidecars) are ignored. A shard entry: ``file``, ``rows``, ``size`` (bytes), ``sets`` (rows per
+annotation set), ``run_id``, ``chunk``, ``created_at`` and ``sidecar`` (``file``, ``column``,
+``dtype``, ``shape``, ``size``, ``sample_blake2b``; absent in stores written before sidecars, whose
+lookups decode the Parquet column).
 """
 from __future__ import annotations
 
