@@ -15,6 +15,7 @@ import hashlib
 import json
 import time
 import uuid
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -366,7 +367,6 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None) -> RunSumma
     _write_run_record(cfg, summary, "running", {"encoder": encoder.describe(), "backend": dict(backend.settings)})
     runner = _Runner(cfg, backend, pr, summary)
     progress = Progress(len(frames), enabled=cfg.progress)
-    stats = {"valid_first_try": 0, "regenerations": 0, "invalid_final": 0, "data_errors": 0}
     pending_rows: list[dict] = []
 
     def flush() -> None:
@@ -375,28 +375,37 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None) -> RunSumma
             summary.shards += 1
             pending_rows.clear()
 
-    batches = [frames[i : i + cfg.batch_size] for i in range(0, len(frames), cfg.batch_size)]
-    max_pixels = cfg.backend_options.get("max_pixels")
-    for batch, loaded in zip(batches, prefetch(([f.image_path for f in b] for b in batches),
-                                               workers=cfg.image_workers, max_pixels=max_pixels)):
-        ok_idx = [i for i, li in enumerate(loaded) if li.image is not None]
-        strat_tasks, cmd_tasks = runner.run([batch[i] for i in ok_idx], [loaded[i].image for i in ok_idx])
-        by_frame = {fi: (s, c) for fi, s, c in zip(ok_idx, strat_tasks, cmd_tasks)}
-        rows = []
-        for i, (frame, li) in enumerate(zip(batch, loaded)):
-            s, c = by_frame.get(i, (None, None))
-            err = li.error or next((t.error for t in (s, c) if t is not None and t.error), None)
-            rows.append(_frame_row(base, frame, s, c, err))
-        _embed(rows, encoder)
+    def finish(rows: list[dict], embedded: Future) -> None:
+        embedded.result()  # re-raises an encoder failure here
         for row in rows:
             _count(row, summary)
         pending_rows.extend(rows)
         summary.processed += len(rows)
-        stats.update(valid_first_try=summary.valid_first_try, regenerations=summary.regenerations,
-                     invalid_final=summary.invalid_final, data_errors=summary.data_errors)
         if len(pending_rows) >= cfg.frames_per_shard:
             flush()
-        progress.update(len(rows), stats)
+        progress.update(len(rows), {"valid_first_try": summary.valid_first_try, "regenerations": summary.regenerations,
+                                    "invalid_final": summary.invalid_final, "data_errors": summary.data_errors})
+
+    batches = [frames[i : i + cfg.batch_size] for i in range(0, len(frames), cfg.batch_size)]
+    max_pixels = getattr(backend, "pixel_budget", None)  # decode no more pixels than the model will see
+    in_flight: tuple[list[dict], Future] | None = None
+    # the text encoder embeds batch i in a thread while the VLM generates batch i + 1
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="realad-encode") as encode_pool:
+        for batch, loaded in zip(batches, prefetch(([f.image_path for f in b] for b in batches),
+                                                   workers=cfg.image_workers, max_pixels=max_pixels)):
+            ok_idx = [i for i, li in enumerate(loaded) if li.image is not None]
+            strat_tasks, cmd_tasks = runner.run([batch[i] for i in ok_idx], [loaded[i].image for i in ok_idx])
+            by_frame = {fi: (s, c) for fi, s, c in zip(ok_idx, strat_tasks, cmd_tasks)}
+            rows = []
+            for i, (frame, li) in enumerate(zip(batch, loaded)):
+                s, c = by_frame.get(i, (None, None))
+                err = li.error or next((t.error for t in (s, c) if t is not None and t.error), None)
+                rows.append(_frame_row(base, frame, s, c, err))
+            if in_flight is not None:
+                finish(*in_flight)
+            in_flight = (rows, encode_pool.submit(_embed, rows, encoder))
+        if in_flight is not None:
+            finish(*in_flight)
     flush()
     progress.close()
     summary.elapsed_s = time.monotonic() - t0

@@ -34,6 +34,7 @@ import prompts
 import schemas
 from annotate.backends import get_backend
 from annotate.encoder import load_encoder
+from annotate.images import load_image
 from annotate.engine import AnnotateConfig, run_annotate, set_identity_for
 
 
@@ -58,8 +59,11 @@ def make_frames(folder: Path, n: int, seed: int = 0) -> list[Path]:
     return paths
 
 
-def bare_loop(backend, paths: list[Path], batch_size: int, max_new_tokens: int) -> float:
-    """The baseline: what a researcher would write by hand with transformers, nothing more."""
+def bare_loop(backend, paths: list[Path], batch_size: int, max_new_tokens: int, *, draft: bool = False) -> float:
+    """The baseline: what a researcher would write by hand with transformers, nothing more.
+
+    ``draft=True`` decodes the JPEGs as the engine does (reduced DCT scale, never below the
+    processor's pixel budget), so the ratio isolates the engine's own overhead."""
     proc, model = backend.processor, backend.model
     texts = {}
     for pid in (prompts.STRATEGY, prompts.COMMAND):
@@ -67,7 +71,10 @@ def bare_loop(backend, paths: list[Path], batch_size: int, max_new_tokens: int) 
         texts[pid] = proc.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
     t0 = time.perf_counter()
     for i in range(0, len(paths), batch_size):
-        images = [Image.open(p).convert("RGB") for p in paths[i : i + batch_size]]
+        if draft:
+            images = [load_image(str(p), backend.pixel_budget).image for p in paths[i : i + batch_size]]
+        else:
+            images = [Image.open(p).convert("RGB") for p in paths[i : i + batch_size]]
         for pid in (prompts.STRATEGY, prompts.COMMAND):
             enc = proc(text=[texts[pid]] * len(images), images=images, padding=True, return_tensors="pt")
             enc = enc.to(backend.device, dtype=model.dtype)
@@ -138,21 +145,25 @@ def main() -> None:
         paths = make_frames(work / "frames", args.frames)
         # warm-up: first calls pay one-off costs (kernel selection, allocator) for both loops alike
         bare_loop(backend, paths[: args.batch_size], args.batch_size, args.max_new_tokens)
-        bare_t, ours_t, summary = [], [], None
-        for r in range(args.repeats):
+        bare_t, draft_t, ours_t, summary = [], [], [], None
+        for r in range(args.repeats):  # interleaved, best of each: the machine may be shared
             bare_t.append(bare_loop(backend, paths, args.batch_size, args.max_new_tokens))
+            draft_t.append(bare_loop(backend, paths, args.batch_size, args.max_new_tokens, draft=True))
             t, summary = ours(backend, encoder, work / "frames", work / f"store{r}", model, args.batch_size,
                               args.max_new_tokens)
             ours_t.append(t)
-        b, o = min(bare_t), min(ours_t)
+        b, d, o = min(bare_t), min(draft_t), min(ours_t)
         print(f"device {backend.device}, dtype {backend.model.dtype}, model {model}, {args.frames} frames, "
               f"batch {args.batch_size}, max_new_tokens {args.max_new_tokens}, torch threads {torch.get_num_threads()}")
         print(f"{'loop':<34}{'seconds':>10}{'frames/s':>12}")
         print(f"{'bare processor+generate':<34}{b:>10.2f}{args.frames / b:>12.2f}")
+        print(f"{'bare, JPEGs decoded as ours':<34}{d:>10.2f}{args.frames / d:>12.2f}")
         print(f"{'realad annotate (1 attempt)':<34}{o:>10.2f}{args.frames / o:>12.2f}")
         overhead = o / b - 1
         print(f"ratio ours/bare frames/s = {b / o:.3f}; overhead {100 * overhead:+.1f}% "
               f"(target <= +15%: {'PASS' if overhead <= 0.15 else 'MISS'})")
+        print(f"ratio ours/bare-with-our-decoding = {d / o:.3f}; overhead of the loop itself (validation, "
+              f"encoding, shards, prefetch) {100 * (o / d - 1):+.1f}%")
         print(f"  valid first try in that run: strategy {summary.strategy_valid_first_try}/{summary.processed}, "
               f"command {summary.command_valid_first_try}/{summary.processed}")
         t5, s5 = ours(backend, encoder, work / "frames", work / "store-regen", model, args.batch_size,

@@ -138,6 +138,9 @@ def test_max_pixels_changes_image_tokens(tiny_models):
     image = _images(1)[0].resize((200, 150))
     enc = small.processor(text=[small._chat_text("x")], images=[image], return_tensors="pt")
     assert enc["image_grid_thw"].prod().item() == 4  # one merged 28x28 patch
+    # the engine decodes no more pixels than the processor keeps: the budget is read from it
+    assert small.pixel_budget == 28 * 28
+    assert get_backend("hf", tiny_models["qwen2_vl"]).pixel_budget == 56 * 56  # build_tiny_vlm's default
     with pytest.raises(ValueError, match="request 0: max_new_tokens must be >= 1"):
         small.generate([GenRequest(image, "x", max_new_tokens=0)])
 

@@ -92,6 +92,9 @@ class Backend(abc.ABC):
             "top_p": options.top_p,
             "max_pixels": options.max_pixels,
         }
+        #: Pixels the model's processor resizes every image down to (None: unknown). The engine
+        #: decodes large JPEGs at a reduced DCT scale that still keeps this many pixels.
+        self.pixel_budget: int | None = options.max_pixels
 
     @abc.abstractmethod
     def generate(self, requests: Sequence[GenRequest]) -> list[str]:

@@ -58,6 +58,14 @@ def _refuse_remote_code(model_path: Path, model_id: str) -> None:
         )
 
 
+def pixel_budget(image_processor) -> int | None:
+    """The pixel count a Qwen-style image processor resizes images down to, or None if it has none."""
+    size = dict(getattr(image_processor, "size", None) or {})
+    if not hasattr(image_processor, "merge_size") or not size.get("longest_edge"):
+        return None
+    return int(size["longest_edge"])
+
+
 class HFBackend(Backend):
     """Native transformers VLMs; greedy batched, seeded one by one, optional constrained decoding."""
 
@@ -84,6 +92,7 @@ class HFBackend(Backend):
         self.tokenizer = tokenizer
         if options.max_pixels is not None:
             apply_max_pixels(self.processor.image_processor, options.max_pixels, model_id)
+        self.pixel_budget = pixel_budget(getattr(self.processor, "image_processor", None))
         load_kwargs = {"dtype": dtype, "local_files_only": True}
         if options.attn_implementation:
             load_kwargs["attn_implementation"] = options.attn_implementation
