@@ -6,20 +6,26 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 
+def fixed_list_values(chunk: pa.Array) -> np.ndarray:
+    """A fixed-size list chunk's values as an (n, width) numpy view of its child's data buffer
+    (zero-copy; the slots of null lists hold junk)."""
+    n, width = len(chunk), chunk.type.list_size
+    child = chunk.values
+    data = np.frombuffer(child.buffers()[1], dtype=child.type.to_pandas_dtype())
+    start = child.offset + chunk.offset * width
+    return data[start:start + n * width].reshape(n, width)
+
+
 def fill(out: np.ndarray, chunk: pa.Array, mask: np.ndarray | None = None) -> None:
     """Copy one Arrow column chunk (rows selected by ``mask``) into ``out``; nulls become zeros.
 
     Fixed-size lists are read from their child's data buffer as is (zero-copy until the one copy
-    into ``out``); the slots of null lists hold junk there and are zeroed.
+    into ``out``, see :func:`fixed_list_values`); the slots of null lists are zeroed.
     """
     n = len(chunk)
     valid = np.ones(n, dtype=bool) if chunk.null_count == 0 else chunk.is_valid().to_numpy(zero_copy_only=False)
     if pa.types.is_fixed_size_list(chunk.type):
-        width = chunk.type.list_size
-        child = chunk.values
-        data = np.frombuffer(child.buffers()[1], dtype=child.type.to_pandas_dtype())
-        start = child.offset + chunk.offset * width
-        vals = data[start:start + n * width].reshape(n, width)
+        vals = fixed_list_values(chunk)
     elif pa.types.is_list(chunk.type) or pa.types.is_large_list(chunk.type):
         width = out.shape[1]
         vals = np.zeros((n, width), dtype=out.dtype)

@@ -34,7 +34,7 @@ from typing import Any, BinaryIO
 import numpy as np
 import pyarrow as pa
 
-from store.arrays import fill
+from store.arrays import fill, fixed_list_values
 from store.atomic import atomic_write_with
 from store.errors import StoreError
 
@@ -81,6 +81,11 @@ def write_sidecar(root: Path, shard_file: str, column: pa.ChunkedArray, dim: int
     def write(fh: BinaryIO) -> None:
         buf = np.empty((min(rows, _BLOCK_ROWS), dim), dtype=DTYPE)
         for chunk in column.chunks:
+            if not chunk.null_count and pa.types.is_fixed_size_list(chunk.type) and len(chunk):
+                vals = fixed_list_values(chunk)
+                if vals.dtype == np.dtype(DTYPE) and vals.shape[1] == dim:  # the stored bytes as they are
+                    fh.write(memoryview(vals).cast("B"))
+                    continue
             for a in range(0, len(chunk), _BLOCK_ROWS):
                 part = chunk.slice(a, _BLOCK_ROWS)
                 block = buf[:len(part)]
