@@ -38,7 +38,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import schemas
 from annotate import scenes, tiny
 from prompts import load_prompt
 
@@ -285,7 +284,6 @@ def train(args: argparse.Namespace) -> dict:
     pad_id = processor.tokenizer.pad_token_id
     image_token_id = model.config.image_token_id
     pids, weights = list(PROMPT_WEIGHTS), list(PROMPT_WEIGHTS.values())
-    losses: dict[str, list[float]] = {pid: [] for pid in pids}
     history = []
     t_train = time.time()
     for step in range(args.steps):

@@ -35,7 +35,6 @@ names what matters, phrased in a few seeded ways.
 """
 from __future__ import annotations
 
-import math
 import random
 from collections.abc import Callable
 from dataclasses import dataclass, field

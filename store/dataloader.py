@@ -41,10 +41,9 @@ import torch
 from torch.utils.data import Dataset
 
 from store.errors import MissingKeysError
-from store.reader import open_store
+from store.reader import DEFAULT_LOOKUP_COLUMNS, MISSING_POLICIES, open_store
 
-MISSING_POLICIES = ("error", "mask")
-DEFAULT_COLUMNS = ("strategy_embedding", "command_onehot", "command_index", "strategy_valid", "command_valid")
+DEFAULT_COLUMNS = DEFAULT_LOOKUP_COLUMNS  # what items carry unless asked otherwise: the store's default
 #: Fields a dataset can serve -> the numpy dtype items carry (one-hots as float32 network inputs,
 #: indices as int64 cross-entropy targets; the values are the store's).
 FIELDS: dict[str, Any] = {

@@ -32,16 +32,14 @@ instead; :meth:`MemoryBuffer.recall` measures an approximate index against exact
 """
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import re
 import uuid
 import warnings
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -49,6 +47,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from store.atomic import atomic_write_bytes, atomic_write_parquet
+from store.manifest import locked
 from store.reader import open_store
 
 FEATURES_DIR = "features"
@@ -89,18 +88,6 @@ def _read_manifest(folder: Path) -> dict | None:
     return manifest
 
 
-@contextmanager
-def _locked(folder: Path) -> Iterator[None]:
-    """Exclusive lock serialising manifest updates of one feature set across processes."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".lock", "a") as fh:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
-
-
 def _check_features(keys: Sequence[str], features: np.ndarray, dim: int | None) -> np.ndarray:
     """Validate keys and the (N, F) matrix; return the matrix as C-contiguous float32."""
     arr = np.asarray(features)
@@ -139,7 +126,7 @@ def add_features(store_path: str | os.PathLike, keys: Sequence[str], features: n
     """
     keys = [str(k) if isinstance(k, np.str_) else k for k in keys]
     folder = _feature_dir(store_path, feature_set)
-    with _locked(folder):
+    with locked(folder):
         manifest = _read_manifest(folder)
         arr = _check_features(keys, features, manifest["dim"] if manifest else None)
         n, dim = arr.shape

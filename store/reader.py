@@ -31,6 +31,9 @@ from store.manifest import MANIFEST_NAME, Manifest
 from store.shards import Shard, StoreContents, load_contents
 from store.views import create_views
 
+#: How :meth:`Store.lookup` (and the dataloader) treat keys the store lacks.
+MISSING_POLICIES: tuple[str, ...] = ("error", "mask")
+
 #: What :meth:`Store.lookup` returns by default ("present" is always added).
 DEFAULT_LOOKUP_COLUMNS: tuple[str, ...] = (
     "strategy_embedding", "command_onehot", "command_index", "strategy_valid", "command_valid")
@@ -361,8 +364,8 @@ class Store:
         ``missing="mask"`` returns zeros for them and ``present`` False. The first call per set loads
         its columns into memory; later calls are numpy gathers.
         """
-        if missing not in ("error", "mask"):
-            raise ValueError(f"missing must be 'error' or 'mask', got {missing!r}")
+        if missing not in MISSING_POLICIES:
+            raise ValueError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
         columns = list(DEFAULT_LOOKUP_COLUMNS if columns is None else columns)
         unknown = [c for c in columns if c not in LOOKUP_COLUMNS]
         if unknown:
