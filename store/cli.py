@@ -84,7 +84,7 @@ def _format_table(table: pa.Table) -> str:
 
 def _format_csv(table: pa.Table) -> str:
     buf = io.StringIO()
-    writer = csv.writer(buf)
+    writer = csv.writer(buf, lineterminator="\n")  # shell-friendly: `... --format csv | tail -1` has no \r
     writer.writerow(table.column_names)
     for r in table.to_pylist():
         writer.writerow([json.dumps(_plain(v)) if isinstance(v, (list, dict)) else ("" if v is None else _plain(v))
