@@ -215,11 +215,12 @@ def test_pending_keeps_order_and_reads_only_that_set(tmp_path):
 
 
 _CHILD_WRITER = textwrap.dedent("""
-    import sys, pyarrow as pa
+    import sys, time, pyarrow as pa
     sys.path.insert(0, {tests!r})
     from store import StoreWriter
     from store_rows import ENCODER, make_table
     root, run_id, shards, rows, dim = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+    pace = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0  # seconds between shards
     base = make_table([f"seed{{i}}" for i in range(rows)], dim)
     w = StoreWriter(root, embedding_dim=dim, encoder_id=ENCODER, run_id=run_id, rows_per_row_group=4096)
     for s in range(shards):
@@ -227,12 +228,13 @@ _CHILD_WRITER = textwrap.dedent("""
         print("writing", s, flush=True)
         w.write(base.set_column(0, "key", keys))
         print("wrote", s, flush=True)
+        time.sleep(pace)
 """).format(tests=str(TESTS))
 
 
-def _spawn_writer(root, run_id, shards, rows, dim=DIM, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", _CHILD_WRITER, str(root), run_id, str(shards), str(rows), str(dim)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+def _spawn_writer(root, run_id, shards, rows, dim=DIM, pace=0.0, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", _CHILD_WRITER, str(root), run_id, str(shards), str(rows), str(dim),
+                             str(pace)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
 def test_two_writer_processes_lose_no_manifest_entries(tmp_path):
@@ -250,6 +252,7 @@ _CHILD_READER = textwrap.dedent("""
     import sys, time
     from store import open_store, StoreError
     root, rows, final, until = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), time.time() + 90
+    print("polling", flush=True)
     seen = [0]
     while seen[-1] < final and time.time() < until:
         try:
@@ -269,9 +272,12 @@ _CHILD_READER = textwrap.dedent("""
 
 def test_reader_process_always_sees_whole_shards_while_a_writer_writes(tmp_path):
     rows, shards = 300, 40
-    writer_proc = _spawn_writer(tmp_path, "live", shards, rows)
+    # the reader polls before the writer starts, and the writer paces its shards, so the reader
+    # sees the store grow however fast or loaded the machine is (no race on who starts first)
     reader_proc = subprocess.Popen([sys.executable, "-c", _CHILD_READER, str(tmp_path), str(rows), str(rows * shards)],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert reader_proc.stdout.readline().strip() == "polling"
+    writer_proc = _spawn_writer(tmp_path, "live", shards, rows, pace=0.02)
     _, err = writer_proc.communicate(timeout=120)
     assert writer_proc.returncode == 0, err
     out, err = reader_proc.communicate(timeout=120)
