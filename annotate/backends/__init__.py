@@ -12,7 +12,7 @@ Backends (:data:`BACKENDS`):
   the model's chat template. Supports constrained decoding.
 - ``minicpm-v2.5`` / ``qwen-vl-chat``: hub "remote code" models (the paper's MiniCPM-Llama3-V-2.5,
   Qwen-VL-Chat v1) through their own ``model.chat``. They run code shipped with the weights, so
-  they refuse to start without ``trust_remote_code=True`` (the ``--trust-remote-code`` flag).
+  they refuse to start unless ``trust_remote_code`` is set (the ``--trust-remote-code`` flag).
 
 Models are resolved by :func:`resolve_model`: ``"demo"`` (the bundled demo model), a local folder,
 or a hub id already in the local cache. Nothing is ever downloaded.
@@ -181,7 +181,7 @@ def get_backend(name: str, model: str | os.PathLike, **options: Any) -> Backend:
     if cls.needs_remote_code and not opts.trust_remote_code:
         raise BackendError(
             f"backend {name!r} runs the model's own Python code (hub remote code); refusing without "
-            "trust_remote_code=True (CLI: --trust-remote-code). Only pass it for model folders you trust."
+            "trust_remote_code (CLI: --trust-remote-code). Only pass it for model folders you trust."
         )
     if opts.batch_size < 1:
         raise BackendError(f"batch_size must be >= 1, got {opts.batch_size}")

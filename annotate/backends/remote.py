@@ -2,7 +2,7 @@
 
 These models ship their own Python code with the weights and answer through their own
 ``model.chat``; loading them runs that code, so :func:`annotate.backends.get_backend` refuses them
-without ``trust_remote_code=True``. Both answer one request per call (MiniCPM's ``chat`` takes one
+unless ``trust_remote_code`` is set. Both answer one request per call (MiniCPM's ``chat`` takes one
 image; Qwen-VL-Chat degrades when batched), so requests run one at a time, in input order.
 Loading is local only (``local_files_only=True``). Constrained decoding is not offered: their
 ``chat`` does not expose logits processors.
@@ -39,14 +39,15 @@ class RemoteCodeBackend(Backend):
             raise BackendError(f"max_pixels is not supported by the {self.name!r} backend (its code sizes images)")
         self.device = resolve_device(options.device)
         kwargs: dict[str, Any] = {
-            "trust_remote_code": True,
+            "trust_remote_code": options.trust_remote_code,  # True: get_backend refused to get here otherwise
             "local_files_only": True,
             "dtype": resolve_dtype(options.dtype, self.device),
         }
         if options.attn_implementation:
             kwargs["attn_implementation"] = options.attn_implementation
         try:
-            self.tokenizer = AutoTokenizer.from_pretrained(model_path, trust_remote_code=True, local_files_only=True)
+            self.tokenizer = AutoTokenizer.from_pretrained(model_path, trust_remote_code=options.trust_remote_code,
+                                                           local_files_only=True)
             self.model = self.auto_model_class.from_pretrained(model_path, **kwargs)
         except (OSError, ValueError, ImportError) as exc:
             raise BackendError(f"cannot load {model_id} from {model_path} with the {self.name!r} backend: {exc}") from exc
@@ -81,7 +82,8 @@ class MiniCPMV25Backend(RemoteCodeBackend):
         self.processor = None
         if any((model_path / f).is_file() for f in _PROCESSOR_FILES):
             try:
-                self.processor = AutoProcessor.from_pretrained(model_path, trust_remote_code=True, local_files_only=True)
+                self.processor = AutoProcessor.from_pretrained(model_path, trust_remote_code=options.trust_remote_code,
+                                                               local_files_only=True)
             except (OSError, ValueError, ImportError) as exc:
                 raise BackendError(f"cannot load the processor of {model_id} from {model_path}: {exc}") from exc
 
