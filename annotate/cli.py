@@ -105,7 +105,7 @@ def annotate_cmd(
             encoder=encoder, max_attempts=max_attempts, seed=seed, batch_size=batch_size, limit=limit,
             shard=parse_shard(shard) if shard else None, frames_per_shard=frames_per_shard, resume=not no_resume,
             retry_errors=retry_errors, source_options=source_options, backend_options=backend_options,
-            image_workers=image_workers, strict=strict, progress=not quiet, trust_remote_code=trust_remote_code,
+            image_workers=image_workers, progress=not quiet, trust_remote_code=trust_remote_code,
             skip_bad=skip_bad,
         )
         summary = run_annotate(cfg)

@@ -57,7 +57,6 @@ class AnnotateConfig:
     source_options: dict = field(default_factory=dict)
     backend_options: dict = field(default_factory=dict)
     image_workers: int = 4
-    strict: bool = False
     progress: bool = True
     trust_remote_code: bool = False
     run_id: str | None = None

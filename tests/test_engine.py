@@ -328,3 +328,32 @@ def test_probs_mode_stores_probabilities_and_their_argmax(tmp_path, minicpm_stan
         slot = {s: i for i, s in enumerate(schemas.PROB_SLOTS)}
         for cat in schemas.CATEGORIES:  # the stored argmax really is the most probable option
             assert r["command_probs"][slot[(cat, r[cat])]] >= 0.8
+
+
+def test_retry_errors_annotates_errored_frames_again(tmp_path, images, tiny_model, encoder):
+    (images / "late.jpg").write_bytes(b"still being copied")
+    st = tmp_path / "store"
+    first = run_annotate(_cfg(images, st, tiny_model, max_attempts=1), encoder=encoder)
+    assert first.data_errors == 1
+    Image.new("RGB", (64, 64), (10, 20, 30)).save(images / "late.jpg")  # the file is whole now
+    plain = run_annotate(_cfg(images, st, tiny_model, max_attempts=1), encoder=encoder)
+    assert plain.processed == 0  # an errored frame counts as done unless asked
+    again = run_annotate(_cfg(images, st, tiny_model, max_attempts=1, retry_errors=True), encoder=encoder)
+    assert again.processed == 1 and again.data_errors == 0
+    late = [r for r in _rows(st) if r["key"] == "late"]
+    assert len(late) == 1 and late[0]["error"] is None and late[0]["run_id"] == again.run_id  # newest wins
+
+
+def test_skip_bad_resumes_past_an_unreadable_shard(tmp_path, images, tiny_model, encoder):
+    st = tmp_path / "store"
+    run_annotate(_cfg(images, st, tiny_model, max_attempts=1, limit=4, batch_size=2, frames_per_shard=2),
+                 encoder=encoder)  # two shards of two frames
+    manifest = json.loads((st / "manifest.json").read_text())
+    victim = st / manifest["shards"][0]["file"]
+    victim.write_bytes(victim.read_bytes()[:100])  # truncated: a disk or copy went wrong
+    import store as store_pkg
+
+    with pytest.raises(store_pkg.StoreError, match=victim.name):
+        run_annotate(_cfg(images, st, tiny_model, max_attempts=1), encoder=encoder)
+    s = run_annotate(_cfg(images, st, tiny_model, max_attempts=1, skip_bad=True), encoder=encoder)
+    assert s.skipped_done == 2 and s.processed == 4  # the unreadable shard's 2 frames are done again
