@@ -1,0 +1,15 @@
+"""ReAL-AD's planner half: the SRI, TRI and HTD as torch modules, their losses, and the head assembling them.
+
+``planner.ReALADHead`` is the public entry point (``planner.ReALADConfig`` its settings); the modules are in
+``planner.sri``, ``planner.tri`` and ``planner.htd``, the losses in ``planner.losses``. See docs/planner.md.
+Imports torch and the lower layers (``schemas``, ``store``), never ``annotate``.
+"""
+from planner.errors import PlannerError
+from planner.head import PlannerOutput, ReALADConfig, ReALADHead
+from planner.htd import DistributionEncoder, HierarchicalTrajectoryDecoder, MLPTrajectoryDecoder
+from planner.sri import GTTrajectoryEncoder, StrategicReasoningInjector, StrategyAdapter
+from planner.tri import TacticalReasoningIntegrator
+
+__all__ = ["DistributionEncoder", "GTTrajectoryEncoder", "HierarchicalTrajectoryDecoder", "MLPTrajectoryDecoder",
+           "PlannerError", "PlannerOutput", "ReALADConfig", "ReALADHead", "StrategicReasoningInjector",
+           "StrategyAdapter", "TacticalReasoningIntegrator"]
