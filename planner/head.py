@@ -281,7 +281,7 @@ class ReALADHead(nn.Module):
     def forward(self, ego: Tensor, strategy_emb: Tensor | None = None, command_onehot: Tensor | None = None,
                 gt_traj: Tensor | None = None, *, gt_mask: Tensor | None = None, mode_mask: Tensor | None = None,
                 present: Tensor | None = None) -> PlannerOutput:
-        """:meth:`inject`, then :meth:`decode` on the injected query; ``ego``: ``(B, query_dim)`` or ``(B, 1, query_dim)``.
+        """:meth:`inject`, then :meth:`decode` on the injected query; ``ego``: ``(B[, 1], query_dim)``.
 
         Needs ``ego_dim == query_dim`` (nothing maps one to the other between the two steps).
         """
