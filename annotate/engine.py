@@ -16,11 +16,9 @@ source's frames, this part of them, minus what the store has) -> :func:`annotate
 """
 from __future__ import annotations
 
-import datetime as _dt
 import hashlib
 import json
 import time
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,8 +27,9 @@ import prompts as prompt_registry
 import schemas
 from annotate import parse
 from annotate.images import DEFAULT_MAX_IMAGE_PIXELS
-from annotate.progress import Progress
 from schemas.errors import RealadError
+from store.progress import Progress
+from store.runs import new_run_id
 
 COMMAND_MODES = ("free", "constrained", "probs")
 
@@ -43,7 +42,7 @@ class AnnotateError(RealadError, RuntimeError):
 class AnnotateConfig:
     """Everything a ``realad annotate`` run is given; ``STORE/runs/<run_id>.json`` records it and
     ``realad annotate --from-run`` builds it again from there. The CLI takes its defaults and help
-    texts from here (:mod:`annotate.config_cli`), and every value is checked when the config is
+    texts from here (:mod:`annotate.cli.fields`), and every value is checked when the config is
     built (:meth:`__post_init__`), so the Python API, the CLI and a replayed run refuse the same
     values with the same one-line :class:`AnnotateError`.
 
@@ -119,7 +118,7 @@ class AnnotateConfig:
         """Options are checked when the config is built, before anything loads: AnnotateError (or the
         backend options' BackendError) with one line naming the flag."""
         from annotate.backends import BackendError, options_class
-        from annotate.executor import EXECUTORS
+        from annotate.executors import EXECUTORS
 
         if self.command_mode not in COMMAND_MODES:
             raise AnnotateError(f"--command-mode must be one of {', '.join(COMMAND_MODES)}, got {self.command_mode!r}")
@@ -140,7 +139,7 @@ class AnnotateConfig:
         if self.executor not in EXECUTORS:
             raise AnnotateError(f"--executor must be one of {', '.join(EXECUTORS)}, got {self.executor!r}")
         if self.executor == "ray":
-            from annotate.executor.ray import RayOptions
+            from annotate.executors.ray import RayOptions
 
             unknown = sorted(set(self.executor_options) - set(RayOptions.__dataclass_fields__))
             if unknown:
@@ -363,16 +362,12 @@ def _write_run_record(cfg: AnnotateConfig, summary: RunSummary, status: str, ext
     record.write(cfg.store)
 
 
-def new_run_id() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
-
-
 def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None, executor=None,
                  provenance: dict | None = None) -> RunSummary:
     """Annotate every pending frame of ``cfg.root`` into ``cfg.store``; see the module docstring.
 
     select_frames -> :func:`annotate.scheduler.annotate_frames`, run where the executor says
-    (``cfg.executor``, :mod:`annotate.executor`) -> :class:`store.writer.StoreWriter`, here.
+    (``cfg.executor``, :mod:`annotate.executors`) -> :class:`store.writer.StoreWriter`, here.
     ``backend`` and ``encoder`` may be passed already loaded (the demo and benchmarks reuse them);
     otherwise they are loaded from ``cfg``, after resume has found that there is work to do (a
     served backend is built first: it loads nothing, and an unreachable server stops the run there).
@@ -381,8 +376,8 @@ def run_annotate(cfg: AnnotateConfig, *, backend=None, encoder=None, executor=No
     :mod:`annotate.replay`).
     """
     from annotate.backends import BackendUnavailable
-    from annotate.encoder import EncoderError, encoder_id_for, load_encoder
-    from annotate.executor import get_executor
+    from annotate.executors import get_executor
+    from store.encoder import EncoderError, encoder_id_for, load_encoder
     from store.writer import StoreWriter
 
     t0 = time.monotonic()
@@ -503,4 +498,4 @@ def count_row(row: dict, s: RunSummary) -> None:
 __all__ = ["AnnotateConfig", "RunSummary", "AnnotateError", "BackendStopped", "Prompts", "run_annotate",
            "set_identity_for", "select_frames", "open_backend", "count_row", "part_of", "parse_part", "check_part",
            "derive_seed",
-           "new_run_id", "COMMAND_MODES"]
+           "COMMAND_MODES"]

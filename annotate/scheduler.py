@@ -61,7 +61,7 @@ class WorkContext:
     cfg: AnnotateConfig
     prompts: Prompts
     backend: Any  # annotate.backends.Backend
-    encoder: Any  # annotate.encoder.TextEncoder (id, dim, encode)
+    encoder: Any  # store.encoder.TextEncoder (id, dim, encode)
     base: dict[str, str]
 
     @property

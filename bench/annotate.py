@@ -33,9 +33,9 @@ from PIL import Image
 import prompts
 import schemas
 from annotate.backends import get_backend
-from annotate.encoder import load_encoder
 from annotate.engine import AnnotateConfig, run_annotate, set_identity_for
 from annotate.images import load_image
+from store.encoder import load_encoder
 
 
 def make_frames(folder: Path, n: int, seed: int = 0) -> list[Path]:

@@ -25,7 +25,7 @@ from pathlib import Path
 import schemas
 from annotate import parse
 from annotate.backends import GenRequest, get_backend
-from annotate.demo.command import agreement, ask_commands, heldout_scenes, parsed_choices
+from annotate.demo.run import agreement, ask_commands, heldout_scenes, parsed_choices
 from prompts import load_prompt
 
 MAX_ATTEMPTS = 5

@@ -47,8 +47,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--batch-size", type=int, default=64)
     args = ap.parse_args()
-    from annotate.encoder import load_encoder
     from schemas import set_identity
+    from store.encoder import load_encoder
 
     enc = load_encoder(args.encoder, device=args.device, batch_size=args.batch_size)
     if enc._st is None:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from annotate.sources.nuscenes_layout import write_nuscenes_layout
+from annotate.demo.nuscenes_layout import write_nuscenes_layout
 
 TRAINVAL_SAMPLES = 34_149
 SAMPLES_PER_SCENE = 40
@@ -83,7 +83,7 @@ def write_tables(root: Path, n_samples: int, ego_poses: bool = False) -> None:
     calibs = [{"token": f"calib{i:02d}", "sensor_token": s["token"], "translation": [0, 0, 0],
                "rotation": [1, 0, 0, 0], "camera_intrinsic": []} for i, s in enumerate(sensors)]
     if ego_poses:
-        from annotate.sources.nuscenes_layout import LIDAR
+        from annotate.demo.nuscenes_layout import LIDAR
         lidar = CHANNELS.index(LIDAR["channel"])
         calibs[lidar].update(translation=LIDAR["translation"], rotation=LIDAR["rotation"])
     scenes, samples, sample_data, poses = [], [], [], []

@@ -31,7 +31,7 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-from annotate.executor.ray import INFO, ROWS, AnnotateWorker  # noqa: E402
+from annotate.executors.ray import INFO, ROWS, AnnotateWorker  # noqa: E402
 
 
 class NullWorker(AnnotateWorker):
@@ -57,7 +57,7 @@ class NullWorker(AnnotateWorker):
 
 
 def _timed_execution_class():
-    from annotate.executor.ray import RayExecution
+    from annotate.executors.ray import RayExecution
 
     class Timed(RayExecution):
         """Notes when each task's result reaches the driver."""
@@ -90,11 +90,11 @@ def main(argv=None) -> int:
 
     import ray
 
-    from annotate.demo.command import write_demo_dataset
-    from annotate.encoder import load_encoder
+    from annotate.demo.run import write_demo_dataset
     from annotate.engine import AnnotateConfig, run_annotate, set_identity_for
-    from annotate.executor.ray import RayExecutor
+    from annotate.executors.ray import RayExecutor
     from annotate.sources import open_source
+    from store.encoder import load_encoder
 
     _Timed = _timed_execution_class()
     work = Path(tempfile.mkdtemp(prefix="bench-ray-"))

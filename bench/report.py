@@ -25,9 +25,9 @@ import numpy as np
 import pyarrow as pa
 from PIL import Image, ImageEnhance
 
+from annotate.report import DEFAULT_SAMPLE, write_report
 from bench.store import ENCODER, synthetic_table
 from store import StoreWriter, open_store
-from store.report import DEFAULT_SAMPLE, write_report
 from store.stats import store_stats
 
 IMAGES = 200

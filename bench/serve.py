@@ -134,8 +134,8 @@ def main(argv: list[str] | None = None) -> None:
 
     import torch
 
-    from annotate.demo.command import write_demo_dataset
-    from annotate.encoder import load_encoder
+    from annotate.demo.run import write_demo_dataset
+    from store.encoder import load_encoder
 
     if args.client_threads:
         torch.set_num_threads(args.client_threads)

@@ -54,7 +54,7 @@ class StoreEncoder:
         self._lock = threading.Lock()
 
     def _candidates(self) -> list[str]:
-        from annotate.encoder import DEFAULT, DEFAULT_ENCODER_ID
+        from store.encoder import DEFAULT, DEFAULT_ENCODER_ID
 
         if self.spec is not None:
             return [self.spec]
@@ -63,7 +63,7 @@ class StoreEncoder:
 
     def resolve(self) -> str:
         """The encoder spec to load (``default`` or a folder), checked against the store's id."""
-        from annotate.encoder import EncoderError, encoder_id_for
+        from store.encoder import EncoderError, encoder_id_for
 
         tried = []
         for spec in self._candidates():
@@ -85,10 +85,10 @@ class StoreEncoder:
             "Pass its folder (--encoder FOLDER, or open_store(..., encoder=FOLDER)) to use embed() or search")
 
     def get(self) -> Any:
-        """The loaded :class:`annotate.encoder.TextEncoder` (loaded on first call)."""
+        """The loaded :class:`store.encoder.TextEncoder` (loaded on first call)."""
         with self._lock:
             if self._encoder is None:
-                from annotate.encoder import EncoderError, load_encoder
+                from store.encoder import EncoderError, load_encoder
 
                 spec = self.resolve()
                 try:

@@ -35,13 +35,13 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from annotate.progress import Progress
 from schemas import annotation_schema, set_identity
 from store.atomic import atomic_write_bytes
 from store.errors import StoreError
 from store.manifest import read_manifest
+from store.progress import Progress, format_eta
 from store.reader import Store, open_store, pending
-from store.runs import EMBED_KIND, RUNS_DIR
+from store.runs import EMBED_KIND, RUNS_DIR, new_run_id
 from store.writer import StoreWriter
 
 #: Rows per shard of the new store (a killed run loses at most this many rows' work).
@@ -82,14 +82,12 @@ class _EmbedProgress(Progress):
     """annotate's progress line, worded for re-embedding."""
 
     def line(self, stats: dict) -> str:
-        from annotate.progress import _fmt_eta
-
         elapsed = time.monotonic() - self.start
         rate = self.done / elapsed if elapsed > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
         pct = 100.0 * self.done / self.total if self.total else 100.0
         return (f"embed {self.done}/{self.total} rows ({pct:5.1f}%) | {rate:7.1f} rows/s | "
-                f"strategies embedded {stats.get('texts', 0)} | shards {stats.get('shards', 0)} | ETA {_fmt_eta(eta)}")
+                f"strategies embedded {stats.get('texts', 0)} | shards {stats.get('shards', 0)} | ETA {format_eta(eta)}")
 
 
 def new_set_identity(info: dict[str, Any], source_set: str, encoder_id: str) -> dict[str, str]:
@@ -150,8 +148,7 @@ def reembed(source: str | os.PathLike, out: str | os.PathLike, encoder: str = "d
 
     ``text_encoder`` may be passed already loaded (benchmarks); ``on_shard`` is told each shard written.
     """
-    from annotate.encoder import EncoderError, encoder_id_for, load_encoder
-    from annotate.engine import new_run_id
+    from store.encoder import EncoderError, encoder_id_for, load_encoder
 
     if rows_per_shard < 1 or batch_size < 1:
         raise ReembedError("--rows-per-shard and --batch-size must be at least 1")

@@ -1,6 +1,6 @@
 """A store's reference commands: what the recorded ego motion says the ego did, next to the VLM's answers.
 
-``realad reference`` (:mod:`annotate.reference`) computes, per frame key, the four commands the
+``realad reference`` computes, per frame key, the four commands the
 dataset's own record implies (nuScenes direction = VAD's navigation command). A store can hold one
 such table, ``STORE/reference/reference.parquet`` (written atomically under the store lock, replaced
 by the next :func:`add_reference`), so that SQL can compare the two by key::
@@ -40,9 +40,10 @@ def reference_path(root: str | os.PathLike) -> Path:
     return Path(root) / REFERENCE_FILE
 
 
-def add_reference(store: str | os.PathLike, reference: pa.Table | str | os.PathLike) -> Path:
-    """Store ``reference`` (a table from :func:`annotate.reference.compute_reference`, or a file that
-    :func:`annotate.reference.load_reference` reads) in the store; returns the file written.
+def add_reference(store: str | os.PathLike, reference: pa.Table) -> Path:
+    """Store the table ``reference`` in the store; returns the file written. The table is what
+    ``realad reference`` computes (``annotate.reference``, which also reads its files; the CLI's
+    ``realad store add-reference FILE`` reads the file there and hands the table here).
 
     Refused (:class:`StoreError`) when the folder is no store, the table lacks ``key`` or a command
     column, or a key occurs twice. Keys the store does not hold are kept (they join nothing).
@@ -50,13 +51,6 @@ def add_reference(store: str | os.PathLike, reference: pa.Table | str | os.PathL
     root = Path(store)
     if read_manifest(root) is None:
         raise StoreError(f"{root}: no store here (no manifest.json): annotate into it first")
-    if not isinstance(reference, pa.Table):
-        from annotate.reference import ReferenceError, load_reference
-
-        try:
-            reference = load_reference(reference)
-        except ReferenceError as exc:
-            raise StoreError(str(exc)) from exc
     missing = [c for c in ("key", *CATEGORIES) if c not in reference.column_names]
     if missing:
         raise StoreError(f"the reference has no column(s) {', '.join(missing)}; columns: {', '.join(reference.column_names)}")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -26,6 +27,11 @@ from store.manifest import RUNS_DIR
 
 #: ``kind`` of a record written by ``realad embed`` (annotate's records carry no kind).
 EMBED_KIND = "embed"
+
+
+def new_run_id() -> str:
+    """A fresh run id: the UTC time to the second and 6 random hex digits (``20261218T101500-3fa2c1``)."""
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
 
 
 @dataclass

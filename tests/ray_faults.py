@@ -1,6 +1,6 @@
 """Test double for the Ray executor's fault tests: a worker whose process really dies on one frame.
 
-:class:`KillingWorker` is :class:`annotate.executor.ray.AnnotateWorker` in every way, except that a
+:class:`KillingWorker` is :class:`annotate.executors.ray.AnnotateWorker` in every way, except that a
 task holding the frame whose key is ``kill_key`` SIGKILLs its own process before answering, every
 time: a frame that keeps killing its worker (what a corrupt image that crashes a native decoder, or
 one that runs the GPU out of memory, does). Ray's handling of the death is real.
@@ -8,7 +8,7 @@ one that runs the GPU out of memory, does). Ray's handling of the death is real.
 import os
 import signal
 
-from annotate.executor.ray import AnnotateWorker
+from annotate.executors.ray import AnnotateWorker
 
 
 class KillingWorker(AnnotateWorker):

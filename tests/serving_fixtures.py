@@ -24,7 +24,7 @@ def demo_server(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def demo_nuscenes(tmp_path_factory):
-    from annotate.demo.command import write_demo_dataset
+    from annotate.demo.run import write_demo_dataset
 
     root = tmp_path_factory.mktemp("demo-nuscenes") / "nuscenes"
     keys = write_demo_dataset(root, 12)

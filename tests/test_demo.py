@@ -13,7 +13,7 @@ import pytest
 import schemas
 from annotate import parse
 from annotate.backends import DEMO_MODEL_DIR, GenRequest, get_backend
-from annotate.demo.command import agreement, ask_commands, heldout_scenes, parsed_choices
+from annotate.demo.run import agreement, ask_commands, heldout_scenes, parsed_choices
 from prompts import load_prompt
 
 N = 32

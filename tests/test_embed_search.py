@@ -16,9 +16,9 @@ from tiny_encoder import build_tiny_encoder, phrase
 from typer.testing import CliRunner
 
 from annotate.cli import app
-from annotate.encoder import encoder_id_for
 from schemas import rows_to_table
 from store import StoreWriter, open_store
+from store.encoder import encoder_id_for
 from store.errors import EncoderUnavailableError
 
 runner = CliRunner()

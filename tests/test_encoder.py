@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from annotate.encoder import DEFAULT_ENCODER_ID, EncoderError, encoder_id_for, load_encoder
+from store.encoder import DEFAULT_ENCODER_ID, EncoderError, encoder_id_for, load_encoder
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,8 @@ from PIL import Image
 import schemas
 import store
 from annotate.demo.tiny import build_tiny_vlm
-from annotate.encoder import load_encoder
 from annotate.engine import AnnotateConfig, AnnotateError, derive_seed, part_of, run_annotate
+from store.encoder import load_encoder
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -21,7 +21,6 @@ from PIL import Image
 from serving import FaultProxy, RecordingServer, prompt_of
 
 import store
-from annotate.encoder import load_encoder
 from annotate.engine import (
     AnnotateConfig,
     BackendStopped,
@@ -34,6 +33,7 @@ from annotate.engine import (
 from annotate.scheduler import WorkContext, annotate_frames
 from annotate.sources import open_source
 from prompts import load_prompt
+from store.encoder import load_encoder
 
 
 @pytest.fixture(scope="module")

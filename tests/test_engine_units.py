@@ -6,7 +6,7 @@ from PIL import Image
 
 from annotate.engine import AnnotateError, RunSummary, derive_seed, parse_part, part_of
 from annotate.images import load_image, prefetch
-from annotate.progress import Progress
+from store.progress import Progress
 
 
 def test_part_split_is_a_partition_and_stable():

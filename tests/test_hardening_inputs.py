@@ -19,9 +19,9 @@ from typer.testing import CliRunner
 
 import store
 from annotate.cli import app
+from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.engine import AnnotateConfig, AnnotateError, RunSummary, count_row
 from annotate.sources import open_source
-from annotate.sources.nuscenes_layout import write_nuscenes_layout
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -11,9 +11,9 @@ from collections import defaultdict
 import pytest
 from PIL import Image
 
+from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.sources import open_source
 from annotate.sources.nuscenes import official_splits
-from annotate.sources.nuscenes_layout import write_nuscenes_layout
 
 
 def devkit():

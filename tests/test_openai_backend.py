@@ -192,8 +192,8 @@ def test_run_record_and_show_name_the_served_model_kind_version_and_requests(tmp
     from typer.testing import CliRunner
 
     from annotate.cli import app
-    from annotate.encoder import load_encoder
     from annotate.engine import AnnotateConfig, run_annotate
+    from store.encoder import load_encoder
 
     root = tmp_path / "imgs"
     root.mkdir()

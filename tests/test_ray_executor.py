@@ -101,7 +101,7 @@ def _busy_workers() -> list[int]:
 
 
 def test_ray_stores_the_rows_a_local_run_stores(ray_cluster, demo_nuscenes, local_store, tmp_path):
-    from annotate.executor.ray import RayExecutor
+    from annotate.executors.ray import RayExecutor
 
     root, keys = demo_nuscenes
     out = tmp_path / "ray"
@@ -156,7 +156,7 @@ def test_a_frame_that_keeps_killing_its_worker_gets_an_error_row_and_its_task_ma
         ray_cluster, demo_nuscenes, local_store, tmp_path):
     import ray_faults
 
-    from annotate.executor.ray import RayExecutor
+    from annotate.executors.ray import RayExecutor
     from annotate.sources import open_source
 
     ray.cloudpickle.register_pickle_by_value(ray_faults)  # the workers cannot import the tests folder
@@ -206,7 +206,7 @@ def test_a_served_backend_runs_on_the_workers_and_its_requests_are_counted_once(
                                                                                demo_server, tmp_path):
     """--backend openai on Ray workers against the session's real `transformers serve` of the demo
     model: each worker sends its share of --concurrency; the run counts every request once."""
-    from annotate.executor.ray import RayExecutor
+    from annotate.executors.ray import RayExecutor
 
     root, _ = demo_nuscenes
     out = tmp_path / "served"
@@ -226,7 +226,7 @@ def test_a_worker_whose_model_gives_another_set_stops_the_run_in_one_line(ray_cl
     import ray_faults
 
     from annotate.engine import AnnotateError
-    from annotate.executor.ray import RayExecutor
+    from annotate.executors.ray import RayExecutor
 
     ray.cloudpickle.register_pickle_by_value(ray_faults)
     root, _ = demo_nuscenes
@@ -287,7 +287,7 @@ def test_a_bad_ray_address_exits_2_in_one_line(demo_nuscenes, tmp_path):
 
 
 def test_worker_backend_counters_are_summed_as_deltas():
-    from annotate.executor.ray import _add_into, _numeric_delta
+    from annotate.executors.ray import _add_into, _numeric_delta
 
     total: dict = {}
     before = {"servers": {"u": {"answered": 2, "failed": 0, "kind": "vllm"}}}
@@ -303,7 +303,7 @@ def test_worker_backend_counters_are_summed_as_deltas():
                                            ({"frames_per_task": 0}, "--frames-per-task must be >= 1")])
 def test_ray_options_out_of_range_are_refused_naming_the_flag(options, says):
     from annotate.engine import AnnotateError
-    from annotate.executor.ray import RayOptions
+    from annotate.executors.ray import RayOptions
 
     with pytest.raises(AnnotateError, match=says):
         RayOptions(**options)

@@ -91,8 +91,8 @@ def world(tmp_path_factory, demo_server, readme_servers):
     from standins import write_minicpm_v25_standin
     from tiny_encoder import build_tiny_encoder
 
+    from annotate.demo.nuscenes_layout import write_nuscenes_layout
     from annotate.demo.tiny import build_tiny_vlm
-    from annotate.sources.nuscenes_layout import write_nuscenes_layout
 
     base = tmp_path_factory.mktemp("world")
     scenes = [[Image.new("RGB", (64, 36), (20 * j + 60 * s, 120, 80)) for j in range(3)] for s in range(2)]

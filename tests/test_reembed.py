@@ -20,9 +20,9 @@ from tiny_encoder import load_sentence_transformer, phrase
 from typer.testing import CliRunner
 
 from annotate.cli import app
-from annotate.encoder import DEFAULT_ENCODER_ID, encoder_id_for, encoder_path
 from schemas import rows_to_table
 from store import StoreWriter, open_store
+from store.encoder import DEFAULT_ENCODER_ID, encoder_id_for, encoder_path
 from store.manifest import read_manifest
 from store.reembed import new_set_identity, reembed
 

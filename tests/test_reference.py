@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 import schemas
 from annotate.cli import app
+from annotate.demo.nuscenes_layout import KEY_FRAME_INTERVAL_US, write_nuscenes_layout
 from annotate.reference import (
     ROAD_OPTIONS,
     SCHEMA,
@@ -27,7 +28,6 @@ from annotate.reference import (
     reference_info,
     write_reference,
 )
-from annotate.sources.nuscenes_layout import KEY_FRAME_INTERVAL_US, write_nuscenes_layout
 
 STEP_S = KEY_FRAME_INTERVAL_US / 1e6  # 0.5 s between nuScenes key frames
 
@@ -269,7 +269,7 @@ def test_bench2drive_speed_and_emergency_at_thresholds_and_gaps(tmp_path):
 # -- files and the command --------------------------------------------------------------------------------
 @pytest.fixture()
 def demo_root(tmp_path):
-    from annotate.demo.command import write_demo_dataset
+    from annotate.demo.run import write_demo_dataset
 
     root = tmp_path / "nuscenes"
     write_demo_dataset(root, 24)

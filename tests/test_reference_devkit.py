@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.reference import compute_reference
-from annotate.sources.nuscenes_layout import write_nuscenes_layout
 
 
 def get_global_sensor_pose(rec, nusc):

@@ -21,11 +21,12 @@ from PIL import Image
 import store
 from annotate.backends import BackendError, BackendOptions
 from annotate.backends.openai import ServedOptions
-from annotate.cli import ANNOTATE_FIELDS, app
-from annotate.config_cli import field_default, field_docs, undocumented
+from annotate.cli import app
+from annotate.cli.annotate import ANNOTATE_FIELDS
+from annotate.cli.fields import field_default, field_docs, undocumented
 from annotate.demo.tiny import build_tiny_vlm
 from annotate.engine import AnnotateConfig, AnnotateError
-from annotate.executor.ray import RayOptions
+from annotate.executors.ray import RayOptions
 from annotate.replay import read_run_config, replay_config
 
 REPO = Path(__file__).resolve().parents[1]

@@ -25,9 +25,9 @@ from typer.testing import CliRunner
 
 from annotate.cli import app
 from annotate.evaluate import compare_sets, evaluate
+from annotate.report.html import pct, script_json
 from schemas import CATEGORIES, OPTIONS, rows_to_table
 from store import StoreWriter, open_store
-from store.report_html import pct, script_json
 
 DIM = 8
 KEYS = [f"frame-{i:03d}" for i in range(40)]

@@ -18,9 +18,9 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from annotate.cli import app
+from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.sources import SOURCES, Frame, SourceError, open_source
 from annotate.sources.nuscenes import official_splits
-from annotate.sources.nuscenes_layout import write_nuscenes_layout
 
 REPO = Path(__file__).resolve().parents[1]
 

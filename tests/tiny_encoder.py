@@ -73,7 +73,7 @@ def build_tiny_encoder(folder: str | Path, *, hidden: int = 32, layers: int = 2,
 
 
 def load_sentence_transformer(folder: str | Path):
-    """The folder loaded by sentence-transformers itself (an oracle independent of annotate.encoder)."""
+    """The folder loaded by sentence-transformers itself (an oracle independent of store.encoder)."""
     from sentence_transformers import SentenceTransformer
 
     return SentenceTransformer(str(folder), device="cpu", local_files_only=True)

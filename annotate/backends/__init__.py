@@ -79,7 +79,7 @@ MIN_PIXELS = PATCH_SIDE * PATCH_SIDE
 @dataclass(frozen=True)
 class BackendOptions:
     """Options every backend receives (see :func:`get_backend`); the CLI flags of the same names
-    take their defaults and help from here (:mod:`annotate.config_cli`).
+    take their defaults and help from here (:mod:`annotate.cli.fields`).
 
     ``device`` defaults to ``auto`` (CUDA when a GPU is visible, else the CPU) in the Python API as
     on the CLI: the same command or script then uses the GPU of a GPU node and still runs on a

@@ -10,8 +10,11 @@ it exactly as a real run does; nothing in the core imports it.
 - :mod:`annotate.demo.tiny`: tiny real transformers VLMs built offline from configs;
 - :mod:`annotate.demo.train`: training of the bundled model (``python -m annotate.demo.train``);
 - :mod:`annotate.demo.model`: the bundled model's folder (``--model demo``; package data);
-- :mod:`annotate.demo.command`: ``realad demo`` and the helpers that score the model on scenes.
+- :mod:`annotate.demo.nuscenes_layout`: writes images and ego motion as a nuScenes table folder
+  (the demo's dataset; tests and benchmarks build nuScenes fixtures with it);
+- :mod:`annotate.demo.run`: what ``realad demo`` runs (:func:`~annotate.demo.run.run_demo`) and the
+  helpers that score the model on scenes; the command itself is :mod:`annotate.cli.demo`.
 
-Submodules load on demand: importing this package costs nothing (the CLI imports
-:mod:`annotate.demo.command` only to register the command).
+Submodules load on demand: importing this package costs nothing (``realad demo`` imports
+:mod:`annotate.demo.run` when it runs).
 """

@@ -349,7 +349,7 @@ def train(args: argparse.Namespace) -> dict:
 def heldout_quality(model_dir: Path, frames: int) -> dict:
     """Constrained-mode agreement per category on held-out scenes, through the ordinary hf backend."""
     from annotate.backends import get_backend
-    from annotate.demo.command import agreement, ask_commands, heldout_scenes, parsed_choices
+    from annotate.demo.run import agreement, ask_commands, heldout_scenes, parsed_choices
 
     scene_list = heldout_scenes(frames)
     backend = get_backend("hf", str(model_dir), batch_size=8)

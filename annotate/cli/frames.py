@@ -5,25 +5,11 @@ import itertools
 import json
 import os
 import sys
-from typing import Any
 
 import typer
 
-from annotate.sources import SOURCES, SourceError, open_source
-
-# The source flags, declared once: `realad frames` and `realad annotate` take the same ones.
-SOURCE_OPTION = typer.Option(..., "--source", "-s", help=f"One of: {', '.join(SOURCES)}.")
-VERSION_OPTION = typer.Option(None, "--version", help="nuscenes: table folder, e.g. v1.0-trainval (default v1.0-mini).")
-SPLIT_OPTION = typer.Option(None, "--split", help="nuscenes: official split name (train, val, mini_train, ...), a file "
-                            "with one scene name per line, or a comma-separated list of scene names.")
-READ_ANNO_OPTION = typer.Option(False, "--read-anno", help="bench2drive: add speed, commands, ... from each frame's "
-                                "gzip JSON to meta (slower).")
-
-
-def options_from_flags(version: str | None, split: str | None, read_anno: bool) -> dict[str, Any]:
-    """The keyword options of ``open_source`` that the flags above set (unset flags are left out)."""
-    given = (("version", version), ("split", split), ("read_anno", read_anno or None))
-    return {k: v for k, v in given if v is not None}
+from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION, options_from_flags
+from annotate.sources import SourceError, open_source
 
 
 def register(app: typer.Typer) -> None:

@@ -36,7 +36,7 @@ import warnings
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-from annotate.executor import Execution, Executor
+from annotate.executors import Execution, Executor
 
 #: How the extra is installed (printed when Ray is missing).
 INSTALL = 'pip install "realad-annotate[ray]"  (from a checkout: pip install -e ".[ray]")'
@@ -408,7 +408,6 @@ class AnnotateWorker:
     def __init__(self, spec: dict) -> None:
         from transformers.utils import logging as hf_logging
 
-        from annotate.encoder import load_encoder
         from annotate.engine import (
             Prompts,
             _encoder_device,
@@ -416,6 +415,7 @@ class AnnotateWorker:
             set_identity_for,
         )
         from annotate.scheduler import WorkContext
+        from store.encoder import load_encoder
 
         hf_logging.disable_progress_bar()
         cfg = spec["cfg"]

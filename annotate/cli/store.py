@@ -1,98 +1,29 @@
-"""``realad query | show | stats | export | store compact`` (registered into the main app).
+"""``realad query | show | stats | export | store compact | store verify`` (registered by :mod:`annotate.cli.main`).
 
 Every command takes ``--skip-bad`` (leave out bad shards, warn on stderr about each) and turns
 store errors into one ``error: ...`` line on stderr and exit code 2, never a traceback.
 """
 from __future__ import annotations
 
-import contextlib
-import csv
-import io
 import json
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 import typer
 
+from annotate.cli.common import SKIP_BAD, cli_errors, emit, format_csv, format_table, open_for_command, plain
 from schemas import CATEGORIES, annotation_schema
 from store.atomic import atomic_write_with
 from store.compaction import compact
 from store.errors import StoreError
-from store.jsonout import dumps, plain_rows, to_plain
-from store.reader import Store, open_store
+from store.jsonout import dumps, plain_rows
+from store.reader import Store
 from store.runs import origin_text, served_text
 from store.stats import store_stats
 from store.verify import verify
 from store.writer import parquet_options
-
-_SKIP_BAD = typer.Option(False, "--skip-bad", help="Leave out unreadable or foreign shards (each is reported on stderr).")
-
-
-@contextlib.contextmanager
-def _cli_errors() -> Iterator[None]:
-    """Turn expected failures into ``error: ...`` on stderr and exit code 2."""
-    try:
-        yield
-    except (StoreError, ValueError, OSError, duckdb.Error, pa.ArrowException) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
-
-
-def _open(path: str, skip_bad: bool, **options: Any) -> Store:
-    store = open_store(path, skip_bad=skip_bad, **options)
-    for item in store.skipped:
-        typer.echo(f"warning: skipped {item}", err=True)
-    return store
-
-
-#: A value as JSON-able Python, for every DuckDB type (``store.jsonout``: NaN/inf as null, ...).
-_plain = to_plain
-
-
-def _cell(value: Any, width: int = 48) -> str:
-    """A value shortened for an aligned text table (long vectors show their head and length)."""
-    if isinstance(value, list) and len(value) > 6:
-        head = ", ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in value[:3])
-        text = f"[{head}, ... ({len(value)})]"
-    elif isinstance(value, float):
-        text = f"{value:.6g}"
-    else:
-        text = "" if value is None else str(_plain(value))
-    text = text.replace("\n", "\\n")
-    return text if len(text) <= width else text[: width - 3] + "..."
-
-
-def _format_table(table: pa.Table) -> str:
-    rows = table.to_pylist()
-    names = table.column_names
-    cells = [[_cell(r[n]) for n in names] for r in rows]
-    widths = [max([len(n)] + [len(c[i]) for c in cells]) for i, n in enumerate(names)]
-    lines = ["  ".join(n.ljust(w) for n, w in zip(names, widths)), "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in cells]
-    lines.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
-    return "\n".join(lines)
-
-
-def _format_csv(table: pa.Table) -> str:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")  # shell-friendly: `... --format csv | tail -1` has no \r
-    writer.writerow(table.column_names)
-    for r in table.to_pylist():
-        writer.writerow([_csv_value(v) for v in r.values()])
-    return buf.getvalue()
-
-
-def _csv_value(v: Any) -> Any:
-    """A CSV cell: nested values as strict JSON, scalars as text (a float keeps nan / inf)."""
-    if isinstance(v, float):
-        return v
-    v = _plain(v)
-    return dumps(v) if isinstance(v, (list, dict)) else ("" if v is None else v)
-
 
 
 def refuse_inside_store(out: str, store: str) -> None:
@@ -104,15 +35,8 @@ def refuse_inside_store(out: str, store: str) -> None:
                          "replace the store's own files: choose a path outside it")
 
 
-def _emit(text: str, out: str | None) -> None:
-    if out:
-        atomic_write_with(out, lambda fh: fh.write(text.encode()))
-    else:
-        typer.echo(text, nl=not text.endswith("\n"))
-
-
 def register(app: typer.Typer) -> None:
-    """Add the store's subcommands to the ``realad`` app."""
+    """Add ``query``, ``show``, ``stats`` and ``export`` to the ``realad`` app."""
 
     @app.command("query")
     def query_cmd(
@@ -124,24 +48,24 @@ def register(app: typer.Typer) -> None:
                                               "(needed only where the store's run records name none that exists here)."),
         allow_files: bool = typer.Option(False, "--allow-files", help="Give the SQL your own file access (COPY ... TO, "
                                          "read_csv, ATTACH); by default it may only read the store's shards."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Run SQL over a store (DuckDB); e.g. `realad query STORE "SELECT speed, count(*) FROM annotations GROUP BY 1"`.
         `embed('text')` is the store's own encoder's vector of a text. The SQL may read only the store's
         shards and writes no file (see --allow-files); --out is written by realad, never inside the store."""
-        with _cli_errors():
+        with cli_errors():
             if fmt not in ("table", "csv", "json"):
                 raise ValueError(f"--format must be table, csv or json, not {fmt!r}")
             if out:
                 refuse_inside_store(out, store)
-            result = _open(store, skip_bad, encoder=encoder, allow_files=allow_files).sql(sql)
+            result = open_for_command(store, skip_bad, encoder=encoder, allow_files=allow_files).sql(sql)
             if fmt == "json":
                 text = dumps(plain_rows(result), indent=1) + "\n"
             elif fmt == "csv":
-                text = _format_csv(result)
+                text = format_csv(result)
             else:
-                text = _format_table(result) + "\n"
-            _emit(text, out)
+                text = format_table(result) + "\n"
+            emit(text, out)
 
     @app.command("show")
     def show_cmd(
@@ -149,13 +73,13 @@ def register(app: typer.Typer) -> None:
         key: str = typer.Argument(..., help="Frame key (nuScenes sample token, Bench2Drive `v1/<clip>_<frame>`, ...)."),
         as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON."),
         annotation_set: str | None = typer.Option(None, "--annotation-set", help="Only this annotation set (id or unique prefix)."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Everything stored for one frame, in every annotation set: answers of every attempt, seeds, errors (Store.get)."""
-        with _cli_errors():
-            rows = _open(store, skip_bad).get(key, annotation_set)
+        with cli_errors():
+            rows = open_for_command(store, skip_bad).get(key, annotation_set)
             if as_json:
-                typer.echo(dumps([_plain(r) for r in rows], indent=1))
+                typer.echo(dumps([plain(r) for r in rows], indent=1))
             else:
                 typer.echo("\n".join(_show_row(r, r.get("embedded_from"), r.get("served_by")) for r in rows))
 
@@ -164,11 +88,11 @@ def register(app: typer.Typer) -> None:
         store: str = typer.Argument(..., help="Store folder."),
         as_json: bool = typer.Option(False, "--json", help="Print the statistics as JSON."),
         top: int = typer.Option(10, "--top", help="How many of the most frequent failures to list."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Rows, keys, annotation sets, validity rates, attempts, command distribution, failures, shards."""
-        with _cli_errors():
-            stats = store_stats(_open(store, skip_bad), top=top)
+        with cli_errors():
+            stats = store_stats(open_for_command(store, skip_bad), top=top)
             typer.echo(json.dumps(stats, indent=1) if as_json else _format_stats(stats))
 
     @app.command("export")
@@ -177,14 +101,14 @@ def register(app: typer.Typer) -> None:
         fmt: str = typer.Option(..., "--format", help="jsonl | parquet"),
         out: str = typer.Option(..., "--out", help="Output file (written atomically)."),
         annotation_set: str | None = typer.Option(None, "--annotation-set", help="Only this annotation set (id or unique prefix)."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Export the current rows (newest per key and set) as JSON lines or one Parquet file."""
-        with _cli_errors():
+        with cli_errors():
             if fmt not in ("jsonl", "parquet"):
                 raise ValueError(f"--format must be jsonl or parquet, not {fmt!r}")
             refuse_inside_store(out, store)
-            st = _open(store, skip_bad)
+            st = open_for_command(store, skip_bad)
             where, params = "", None
             if annotation_set is not None:
                 where, params = "WHERE annotation_set = $s", {"s": st.resolve_set(annotation_set)}
@@ -192,19 +116,18 @@ def register(app: typer.Typer) -> None:
             rows = export_rows(reader, out, fmt, st)
             typer.echo(f"exported {rows} rows to {out}", err=True)
 
-    from store.planner_cli import register as register_planner
 
-    store_app = typer.Typer(help="Maintain a store.", no_args_is_help=True)
-    app.add_typer(store_app, name="store")
-    register_planner(app, store_app)  # realad embed, realad search, realad store add-reference
+
+def register_maintenance(store_app: typer.Typer) -> None:
+    """Add ``compact`` and ``verify`` to the ``realad store`` group."""
 
     @store_app.command("compact")
     def compact_cmd(
         store: str = typer.Argument(..., help="Store folder."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Rewrite the store without shadowed rows (older answers for a key and set); merge small shards."""
-        with _cli_errors():
+        with cli_errors():
             result = compact(store, skip_bad=skip_bad)
             for item in result.pop("skipped", []):
                 typer.echo(f"warning: skipped {item}", err=True)
@@ -219,7 +142,7 @@ def register(app: typer.Typer) -> None:
         """Read every listed shard whole and compare every sidecar to its Parquet; list unlisted files.
 
         One line per problem on stdout; exit 1 when a problem remains (after --fix: one it could not repair)."""
-        with _cli_errors():
+        with cli_errors():
             report = verify(store, fix=fix)
         for problem in report.problems:
             typer.echo(problem.line())
@@ -277,7 +200,7 @@ def _show_row(r: dict[str, Any], origin: dict[str, Any] | None = None,
         f"   model {r['model_id']} via {r['backend']}, command mode {r['command_mode']}, encoder {r['encoder_id']}",
         f"   prompts: strategy {r['strategy_prompt_id']} ({r['strategy_prompt_sha256'][:12]}), "
         f"command {r['command_prompt_id']} ({r['command_prompt_sha256'][:12]})",
-        f"   run {r['run_id']}, created {_plain(r['created_at'])}, {r['shard']} row {r['shard_row']}",
+        f"   run {r['run_id']}, created {plain(r['created_at'])}, {r['shard']} row {r['shard_row']}",
         f"   frame {r['key']} from {r['source']}: {r['image_path']}",
     ]
     if origin:

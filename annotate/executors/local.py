@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 
-from annotate.executor import Execution, Executor
+from annotate.executors import Execution, Executor
 
 
 class LocalExecution(Execution):

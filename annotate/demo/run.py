@@ -1,4 +1,5 @@
-"""``realad demo``: the whole pipeline on generated scenes with the bundled demo model, offline.
+"""What ``realad demo`` runs (:mod:`annotate.cli.demo`): the whole pipeline on generated scenes with the
+bundled demo model, offline.
 
 It writes held-out synthetic scenes (:mod:`annotate.demo.scenes`, seeds never used in training) as a
 nuScenes ``v1.0-mini`` layout, annotates them with ``--model demo`` through
@@ -80,7 +81,7 @@ def write_demo_dataset(root: Path, frames: int) -> list[str]:
     attributes, so the stored annotations can be compared with what the scenes show.
     """
     from annotate.demo import motion, scenes
-    from annotate.sources.nuscenes_layout import write_nuscenes_layout
+    from annotate.demo.nuscenes_layout import write_nuscenes_layout
 
     generated = [scenes.generate_scene(scenes.DEMO_SEED_BASE + i) for i in range(frames)]
     tokens = write_nuscenes_layout(root, [[s.image] for s in generated], version="v1.0-mini",
@@ -175,7 +176,7 @@ def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=p
     quality = evaluate(store_dir, reference, reference_info={"root": str(root)})
     echo(f"\nAgainst the commands the scenes' recorded ego motion implies (`{eval_cmd}`):")
     echo(quality.to_text(confusion=False))
-    from store.report import write_report
+    from annotate.report import write_report
 
     with open_store(store_dir) as st:  # the same page as `realad report STORE --reference-root ROOT ...`
         page = write_report(st, out / "report.html", reference=reference,
@@ -197,24 +198,3 @@ def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=p
         "store": str(store_dir),
         "root": str(root),
     }
-
-
-def register(app) -> None:
-    """Add ``realad demo`` to the ``realad`` app."""
-    import typer
-
-    @app.command("demo")
-    def demo_cmd(
-        out: str = typer.Option("realad-demo", "--out", help="Folder for the generated dataset and the store."),
-        frames: int = typer.Option(24, "--frames", help="How many frames to generate and annotate."),
-        quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
-    ) -> None:
-        """Annotate generated driving scenes with the bundled demo model, end to end, offline."""
-        from annotate.backends import BackendError
-        from annotate.engine import AnnotateError
-
-        try:
-            run_demo(out, frames, progress=not quiet, echo=typer.echo)
-        except (AnnotateError, BackendError, ValueError) as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)

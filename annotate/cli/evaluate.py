@@ -13,9 +13,7 @@ from pathlib import Path
 import pyarrow as pa
 import typer
 
-from annotate.sources.cli import SPLIT_OPTION, VERSION_OPTION, options_from_flags
-
-REFERENCE_SOURCES = ("nuscenes", "bench2drive")
+from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, reference_table
 
 
 def write_disagreements(table: pa.Table, path: str) -> None:
@@ -34,31 +32,6 @@ def write_disagreements(table: pa.Table, path: str) -> None:
         atomic_write_with(path, lambda fh: pacsv.write_csv(table, fh))
     else:
         raise ValueError(f"--disagreements {path}: the file must end in .jsonl, .csv or .parquet")
-
-
-def _reference(reference: str | None, root: str | None, source: str | None, version: str | None,
-               split: str | None) -> tuple[pa.Table, dict]:
-    """The reference table and what describes it in the report (where it came from, its rules)."""
-    from annotate import reference as ref_module
-
-    if reference is not None:
-        if root is not None or source is not None or version is not None or split is not None:
-            raise ValueError("--reference FILE takes no --reference-root / --source / --version / --split "
-                             "(they say how to compute a reference, the file already is one)")
-        table = ref_module.load_reference(reference)
-        where = {"path": str(Path(reference).resolve())}
-    else:
-        if source not in REFERENCE_SOURCES:
-            raise ValueError(f"--reference-root needs --source {' or '.join(REFERENCE_SOURCES)}"
-                             + (f", not {source!r}" if source else ""))
-        table = ref_module.compute_reference(root, source, **options_from_flags(version, split, False))
-        where = {"root": str(Path(root).resolve())}
-    info = ref_module.reference_info(table)
-    problems = info.get("problems") or []
-    if problems:  # what the dataset reader skipped; `realad reference` lists every one
-        typer.echo(f"note: the reference skipped {len(problems)} record(s) of the dataset, e.g. {problems[0]}", err=True)
-    return table, {**where, **{k: info[k] for k in ("source_options", "rules") if k in info},
-                   "problems": len(problems)}
 
 
 def register(app: typer.Typer) -> None:
@@ -116,7 +89,7 @@ def register(app: typer.Typer) -> None:
                 if against_set is not None:
                     report = compare_sets(st, set_id, against_set, categories=category)
                 elif given:
-                    table, info = _reference(reference, reference_root, source, version, split)
+                    table, info = reference_table(reference, reference_root, source, version, split)
                     report = evaluate(st, table, set_id, categories=category, reference_info=info)
                 else:  # the reference the store keeps (realad store add-reference)
                     report = evaluate(st, None, set_id, categories=category)

@@ -1,4 +1,4 @@
-"""``realad embed`` and ``realad search`` (registered by :func:`store.cli.register`).
+"""``realad embed``, ``realad search`` and ``realad store add-reference`` (registered by :mod:`annotate.cli.main`).
 
 Both turn store errors into one ``error: ...`` line and exit code 2, like the other store commands.
 """
@@ -8,7 +8,7 @@ import json
 
 import typer
 
-from store.cli import _SKIP_BAD, _cli_errors, _format_table, _open, _plain
+from annotate.cli.common import SKIP_BAD, cli_errors, format_table, open_for_command, plain
 
 _ENCODER_HELP = ("Folder of the store's own text encoder, where its run records do not name one that exists "
                  "here (the default encoder needs none).")
@@ -24,7 +24,7 @@ def _device(device: str) -> str:
 
 def _format_hits(hits) -> str:
     """The search table (key, similarity, commands) with each hit's whole strategy on the line below it."""
-    lines = _format_table(hits.drop_columns(["annotation_set", "strategy_text"])).splitlines()
+    lines = format_table(hits.drop_columns(["annotation_set", "strategy_text"])).splitlines()
     out = lines[:2]
     for row, text in zip(lines[2:-1], hits.column("strategy_text").to_pylist()):
         out += [row.rstrip(), "      " + (text or "(no strategy text)").replace("\n", " ")]
@@ -48,14 +48,14 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
         rows_per_shard: int = typer.Option(8192, "--rows-per-shard", help="Rows per atomic shard of the new store."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress line."),
         as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Re-embed every stored strategy with another text encoder into a new store; the VLM does not run."""
         from dataclasses import asdict
 
         from store.reembed import reembed
 
-        with _cli_errors():
+        with cli_errors():
             if not quiet:
                 from transformers.utils import logging as hf_logging
 
@@ -76,14 +76,14 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
         encoder: str | None = typer.Option(None, "--encoder", help=_ENCODER_HELP),
         device: str = typer.Option("cpu", "--device", help="Where the query text is embedded."),
         as_json: bool = typer.Option(False, "--json", help="Print the hits as JSON lines."),
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Stored strategies nearest in meaning to TEXT (exact cosine search): key, similarity, strategy, commands."""
-        with _cli_errors():
-            st = _open(store, skip_bad, encoder=encoder, encoder_device=_device(device))
+        with cli_errors():
+            st = open_for_command(store, skip_bad, encoder=encoder, encoder_device=_device(device))
             hits = st.search(text, k, annotation_set=annotation_set, where=where)
             if as_json:
-                typer.echo("\n".join(json.dumps(_plain(r)) for r in hits.to_pylist()))
+                typer.echo("\n".join(json.dumps(plain(r)) for r in hits.to_pylist()))
             else:
                 typer.echo(_format_hits(hits))
 
@@ -94,11 +94,12 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Keep reference commands in the store: SQL and where= predicates then see them as ref_* columns
         of the view `annotations_ref` (e.g. `direction = ref_direction`)."""
+        from annotate.reference import load_reference
         from store.references import add_reference
 
-        with _cli_errors():
-            path = add_reference(store, reference)
-            st = _open(store, False)
+        with cli_errors():
+            path = add_reference(store, load_reference(reference))
+            st = open_for_command(store, False)
             t = st.sql("SELECT count(*) AS rows, count(ref_dataset) AS matched FROM annotations_ref").to_pylist()[0]
         typer.echo(f"reference stored in {path}: {t['matched']} of {t['rows']} current rows have a reference "
                    f"(columns {', '.join(st.reference_columns or [])})")

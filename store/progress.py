@@ -1,5 +1,5 @@
-"""Live progress of an annotation run on stderr: frames/s, first-try validity, regenerations,
-failures and ETA. On a terminal it redraws one line; in a log file it prints a line every
+"""Live progress of a long run on stderr (``realad annotate``: frames/s, first-try validity,
+regenerations, failures and ETA; ``realad embed`` words its own line) and ETA formatting. On a terminal it redraws one line; in a log file it prints a line every
 ``log_every`` seconds so unattended cluster jobs still show where they are."""
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import time
 from typing import TextIO
 
 
-def _fmt_eta(seconds: float) -> str:
+def format_eta(seconds: float) -> str:
+    """``seconds`` as ``MM:SS`` or ``H:MM:SS``; ``--:--`` when unknown (NaN or infinite)."""
     if seconds != seconds or seconds == float("inf"):
         return "--:--"
     seconds = int(seconds)
@@ -39,7 +40,7 @@ class Progress:
         return (f"annotate {self.done}/{self.total} ({pct:5.1f}%) | {rate:6.2f} frames/s | "
                 f"valid first try {vft:5.1f}% | regenerations {stats.get('regenerations', 0)} | "
                 f"invalid {stats.get('invalid_final', 0)} | errors {stats.get('data_errors', 0)} | "
-                f"ETA {_fmt_eta(eta)}")
+                f"ETA {format_eta(eta)}")
 
     def update(self, n: int, stats: dict) -> None:
         self.done += n

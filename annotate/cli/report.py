@@ -1,4 +1,4 @@
-"""``realad report STORE --out report.html`` (registered into the main app); the page is :mod:`store.report`'s.
+"""``realad report STORE --out report.html`` (registered by :mod:`annotate.cli.main`); the page is :mod:`annotate.report`'s.
 
 Errors (a bad ``--where``, an unknown set, a reference that shares no key) are one ``error: ...``
 line and exit code 2, as for the other store commands.
@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import typer
 
-from annotate.sources.cli import SPLIT_OPTION, VERSION_OPTION
-from store.cli import _SKIP_BAD, _cli_errors, _open
-from store.report import DEFAULT_PAIRS, DEFAULT_SAMPLE, write_report
+from annotate.cli.common import SKIP_BAD, SPLIT_OPTION, VERSION_OPTION, cli_errors, open_for_command, reference_table
+from annotate.report import DEFAULT_PAIRS, DEFAULT_SAMPLE, write_report
 
 
 def register(app: typer.Typer) -> None:
@@ -35,18 +34,16 @@ def register(app: typer.Typer) -> None:
         source: str | None = typer.Option(None, "--source", "-s", help="With --reference-root: nuscenes | bench2drive."),
         version: str | None = VERSION_OPTION,
         split: str | None = SPLIT_OPTION,
-        skip_bad: bool = _SKIP_BAD,
+        skip_bad: bool = SKIP_BAD,
     ) -> None:
         """One self-contained HTML page: figures, command charts, failures and a filterable gallery per set."""
-        with _cli_errors():
+        with cli_errors():
             ref_table, ref_info = None, None
             if reference is not None or reference_root is not None:
-                from annotate.evaluate_cli import _reference
-
-                ref_table, ref_info = _reference(reference, reference_root, source, version, split)
+                ref_table, ref_info = reference_table(reference, reference_root, source, version, split)
             elif source is not None or version is not None or split is not None:
                 raise ValueError("--source / --version / --split describe --reference-root; give it too")
-            st = _open(store, skip_bad)
+            st = open_for_command(store, skip_bad)
             result = write_report(st, out, sets=set_ids, sample=sample, seed=seed, where=where, pairs=pairs, top=top,
                                   reference=ref_table, reference_info=ref_info)
             for note in result.notes:

@@ -1,4 +1,4 @@
-"""The ``realad`` command line. Each area registers its own subcommands here."""
+"""``realad annotate`` and ``realad prompts`` (registered by :mod:`annotate.cli.main`)."""
 from __future__ import annotations
 
 import json
@@ -8,41 +8,10 @@ import typer
 import prompts as prompt_registry
 from annotate.backends import BackendOptions
 from annotate.backends.openai import ServedOptions
-from annotate.config_cli import field_help, option
+from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION
+from annotate.cli.fields import field_help, option
 from annotate.engine import AnnotateConfig, AnnotateError
-from annotate.executor.ray import RayOptions
-from annotate.sources.cli import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION
-
-app = typer.Typer(
-    name="realad",
-    help="Annotation pipeline and feature store for reasoning-augmented driving planners (ReAL-AD).",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-
-@app.callback()
-def _root() -> None:
-    """Annotation pipeline and feature store for reasoning-augmented driving planners (ReAL-AD)."""
-
-
-@app.command("prompts")
-def prompts_cmd(
-    prompt_dir: list[str] | None = typer.Option(None, "--prompt-dir", help="Extra folder of NAME.txt prompts."),
-    show: str | None = typer.Option(None, "--show", help="Print the full text of this prompt id."),
-) -> None:
-    """List the prompts that can be selected by id, with their sha256."""
-    try:
-        if show:
-            p = prompt_registry.load_prompt(show, prompt_dir or ())
-            typer.echo(p.text)
-            return
-        for p in prompt_registry.list_prompts(prompt_dir or ()).values():
-            typer.echo(json.dumps({"id": p.id, "sha256": p.sha256, "path": str(p.path)}))
-    except prompt_registry.PromptError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+from annotate.executors.ray import RayOptions
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -54,7 +23,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return (RealadError,)
 
 
-# `realad annotate`'s defaults and help texts come from the config dataclasses (annotate/config_cli.py).
+# `realad annotate`'s defaults and help texts come from the config dataclasses (annotate/cli/fields.py).
 _C, _B, _S, _R = AnnotateConfig, BackendOptions, ServedOptions, RayOptions
 
 #: Each flag of `realad annotate` -> the config field it sets ("<option dict>.<key>" for the option
@@ -128,7 +97,23 @@ def _fresh_config(ctx: typer.Context, params: dict) -> dict:
     return cfg
 
 
-@app.command("annotate")
+def prompts_cmd(
+    prompt_dir: list[str] | None = typer.Option(None, "--prompt-dir", help="Extra folder of NAME.txt prompts."),
+    show: str | None = typer.Option(None, "--show", help="Print the full text of this prompt id."),
+) -> None:
+    """List the prompts that can be selected by id, with their sha256."""
+    try:
+        if show:
+            p = prompt_registry.load_prompt(show, prompt_dir or ())
+            typer.echo(p.text)
+            return
+        for p in prompt_registry.list_prompts(prompt_dir or ()).values():
+            typer.echo(json.dumps({"id": p.id, "sha256": p.sha256, "path": str(p.path)}))
+    except prompt_registry.PromptError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+
+
 def annotate_cmd(
     ctx: typer.Context,
     root: str | None = typer.Argument(None, help=field_help(_C, "root")),
@@ -220,33 +205,7 @@ def annotate_cmd(
         raise typer.Exit(1)
 
 
-def _register_all() -> None:
-    from store.cli import register as register_store
-
-    register_store(app)
-    from annotate.sources.cli import register as register_sources
-
-    register_sources(app)
-    from annotate.demo.command import register as register_demo
-
-    register_demo(app)
-    from annotate.reference_cli import register as register_reference
-
-    register_reference(app)
-    from annotate.evaluate_cli import register as register_eval
-
-    register_eval(app)
-    from store.report_cli import register as register_report
-
-    register_report(app)
-
-
-_register_all()
-
-
-def main() -> None:  # console-script entry point
-    app()
-
-
-if __name__ == "__main__":
-    main()
+def register(app: typer.Typer) -> None:
+    """Add ``realad prompts`` and ``realad annotate`` to the ``realad`` app."""
+    app.command("prompts")(prompts_cmd)
+    app.command("annotate")(annotate_cmd)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from annotate.identity import folder_id
 from schemas.errors import RealadError
+from store.identity import folder_id
 
 DEFAULT = "default"
 DEFAULT_ENCODER_ID = "sentence-transformers/all-MiniLM-L6-v2"

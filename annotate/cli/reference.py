@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from annotate.sources.cli import SPLIT_OPTION, VERSION_OPTION, options_from_flags
+from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, options_from_flags
 
 #: Problems printed on stderr; the output's header / metadata lists them all.
 SHOWN_PROBLEMS = 10

@@ -17,7 +17,7 @@ for byte (with the same DuckDB, whose ``hash`` it is), and a set's gallery shows
 size is bounded by the sample: thumbnails are about 320 px wide JPEGs (each image embedded once,
 however many cards show it), so the default 200 frames give a page of a few MB.
 
-Rendering (escaping, thumbnails) lives in :mod:`store.report_html`.
+Rendering (escaping, thumbnails) lives in :mod:`annotate.report.html`.
 """
 from __future__ import annotations
 
@@ -86,7 +86,7 @@ class SetSection:
 
 @dataclass
 class ReportData:
-    """Everything :func:`store.report_html.render` turns into the page."""
+    """Everything :func:`annotate.report.html.render` turns into the page."""
 
     stats: dict[str, Any]
     sets: list[SetSection]
@@ -313,8 +313,8 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
 
 def write_report(st: Store, out: str | os.PathLike, **options: Any) -> ReportResult:
     """Collect, render and atomically write the page to ``out`` (options as :func:`collect_report`)."""
+    from annotate.report.html import render
     from store.atomic import atomic_write_with
-    from store.report_html import render
 
     t0 = time.perf_counter()
     data = collect_report(st, **options)

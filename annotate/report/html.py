@@ -1,10 +1,10 @@
-"""The page of ``realad report``: HTML from :class:`store.report.ReportData`, thumbnails, escaping.
+"""The page of ``realad report``: HTML from :class:`annotate.report.ReportData`, thumbnails, escaping.
 
 Everything that comes from a store is untrusted text (a VLM can answer ``<script>``): every such
 string reaches the page through :func:`esc` (``html.escape`` with quotes) and the one JSON block
 through :func:`script_json` (``<``, ``>``, ``&``, U+2028 and U+2029 written as ``\\uXXXX``, so no
 string can close the ``<script>`` element or break a JavaScript parser). The CSS and the little
-JavaScript (gallery filters) are package files (``store/report.css``, ``store/report.js``) inlined
+JavaScript (gallery filters) are package files (``annotate/report/report.css``, ``annotate/report/report.js``) inlined
 into the page; nothing is fetched from the network when it opens.
 
 Thumbnails are decoded by :func:`annotate.images.load_image` (JPEGs at a reduced DCT scale), cut to
@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from annotate.report.collect import Comparison, ReportData, SetSection
 from schemas import CATEGORIES, OPTIONS
-from store.report import Comparison, ReportData, SetSection
 
 THUMB_WIDTH = 320
 THUMB_QUALITY = 72

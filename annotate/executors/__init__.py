@@ -46,8 +46,8 @@ class Execution:
 
 
 class Executor:
-    """Where the work runs; subclasses: :class:`annotate.executor.local.LocalExecutor`,
-    :class:`annotate.executor.ray.RayExecutor`."""
+    """Where the work runs; subclasses: :class:`annotate.executors.local.LocalExecutor`,
+    :class:`annotate.executors.ray.RayExecutor`."""
 
     name = ""
 
@@ -69,14 +69,14 @@ def get_executor(cfg) -> Executor:
     from annotate.engine import AnnotateError
 
     if cfg.executor == "local":
-        from annotate.executor.local import LocalExecutor
+        from annotate.executors.local import LocalExecutor
 
         if cfg.executor_options:
             raise AnnotateError(f"{', '.join('--' + k.replace('_', '-') for k in sorted(cfg.executor_options))} "
                                 f"are for --executor ray")
         return LocalExecutor()
     if cfg.executor == "ray":
-        from annotate.executor.ray import RayExecutor
+        from annotate.executors.ray import RayExecutor
 
         return RayExecutor(**cfg.executor_options)
     raise AnnotateError(f"--executor must be one of {', '.join(EXECUTORS)}, got {cfg.executor!r}")
