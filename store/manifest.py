@@ -15,6 +15,7 @@ Layout of a store folder, every path named by a constant here (the README draws 
       runs/<run_id>.json             RUNS_DIR: one record per ``realad annotate`` / ``realad embed``
                                      run (:class:`store.runs.RunRecord`)
       reference/reference.parquet    REFERENCE_FILE: reference commands (``realad store add-reference``)
+      reviews/reviews.parquet        REVIEWS_FILE: human verdicts (``realad store add-reviews``)
       features/<feature_set>/        FEATURES_DIR: the memory buffer's feature sets (``store.memory``),
         manifest.json                  each with its own manifest ("format": FEATURES_FORMAT)
         part-*.parquet
@@ -67,6 +68,7 @@ SHARD_DIR = "shards"
 COMPACT_LOCK_NAME = ".compact.lock"
 RUNS_DIR = "runs"
 REFERENCE_FILE = "reference/reference.parquet"
+REVIEWS_FILE = "reviews/reviews.parquet"
 FEATURES_DIR = "features"
 FORMAT = "realad-store"
 #: ``format`` of a feature set's manifest (``features/<feature_set>/manifest.json``).

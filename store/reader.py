@@ -34,6 +34,8 @@ from store.keyindex import KeyIndex
 from store.manifest import MANIFEST_NAME, Manifest, not_a_folder
 from store.references import VIEW as REFERENCE_VIEW
 from store.references import attach_reference
+from store.reviews import VIEW as REVIEW_VIEW
+from store.reviews import attach_reviews
 from store.runs import embedding_origins, served_by
 from store.selection import SET_ID_RE, matching_sets, selected_keys
 from store.shards import Shard, StoreContents, load_contents
@@ -261,6 +263,7 @@ class Store:
         self.encoder = StoreEncoder(root, self.encoder_id, self.embedding_dim, spec=encoder, device=encoder_device)
         self._selections: dict[tuple[str, str], np.ndarray] = {}
         self._ref_columns: list[str] | None = None
+        self._review_columns: list[str] | None = None
         self._searchable: dict[tuple[str, str | None], tuple[pa.Array, np.ndarray]] = {}
         #: False: SQL may only read the listed shards (``store.confine``); True lifts that.
         self.allow_files = allow_files
@@ -275,6 +278,8 @@ class Store:
             create_views(con, [str(s.path) for s in self.shards], [s.file for s in self.shards], self.embedding_dim)
             self.encoder.register(con)  # embed(text): loads the encoder only when a query calls it
             self._ref_columns = attach_reference(con, self.root)  # view annotations_ref, if any
+            base = REFERENCE_VIEW if self._ref_columns is not None else "annotations"
+            self._review_columns = attach_reviews(con, self.root, base)  # view annotations_reviewed, if any
             confine(con, [str(s.path) for s in self.shards], allow_files=self.allow_files)
             self._con, self._con_pid = con, os.getpid()
         return self._con
@@ -455,7 +460,8 @@ class Store:
 
         ``where``: a DuckDB predicate over the ``annotations`` view (e.g. ``"command_valid AND
         strategy_attempts = 1"``), or over ``annotations_ref`` when the store holds reference commands
-        (``store.references``: ``"direction = ref_direction"``); keys whose row fails it count as absent. It runs once per
+        (``store.references``: ``"direction = ref_direction"``) and ``annotations_reviewed`` when it keeps
+        human reviews (``store.reviews``: ``"review_accepted"``); keys whose row fails it count as absent. It runs once per
         (set, predicate) and is kept as a mask over the set's rows, so later calls cost one more
         gather; a predicate DuckDB cannot run raises :class:`store.errors.PredicateError`.
         """
@@ -546,8 +552,17 @@ class Store:
         self.connection()
         return self._ref_columns
 
+    @property
+    def review_columns(self) -> list[str] | None:
+        """The ``review_*`` columns of the view ``annotations_reviewed`` (None: the store keeps no reviews)."""
+        self.connection()
+        return self._review_columns
+
     def _predicate_relation(self) -> str:
-        """What ``where=`` predicates run over: ``annotations``, joined to the reference if the store has one."""
+        """What ``where=`` predicates run over: ``annotations``, joined to the reference and the reviews the
+        store keeps (``store.references``, ``store.reviews``)."""
+        if self.review_columns is not None:
+            return REVIEW_VIEW
         return REFERENCE_VIEW if self.reference_columns is not None else "annotations"
 
     # -- search by meaning ---------------------------------------------------------------------------
