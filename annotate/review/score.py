@@ -268,8 +268,8 @@ def score_reviews(st: Store, files: Sequence[ReviewFile], reference: pa.Table | 
             judged = _reference_judgment(v, ann, refv)
             if judged is not None:
                 rr[f"reference_{judged}"] += 1
-    for sid in sets:  # fields in page order
-        sets[sid] = {f: sets[sid][f] for f in FIELDS if f in sets[sid]}
+    order = [s["id"] for s in st.annotation_sets()]  # sets in the store's order, fields in the page's
+    sets = {sid: {f: sets[sid][f] for f in FIELDS if f in sets[sid]} for sid in order if sid in sets}
     agreement, light = [], {}
     reviewers = sorted({rf.reviewer for rf in files})
     by_item: dict[tuple[str, str, str], dict[str, str]] = {}
