@@ -2,7 +2,7 @@
 
 - :mod:`annotate.cli.annotate`: ``annotate``, ``prompts``;
 - :mod:`annotate.cli.store`: ``query``, ``show``, ``stats``, ``export``, ``store compact``, ``store verify``;
-- :mod:`annotate.cli.embed`: ``embed``, ``search``, ``store add-reference``;
+- :mod:`annotate.cli.embed`: ``embed``, ``search``, ``store add-reference``, ``store add-reviews``;
 - :mod:`annotate.cli.frames`: ``frames``;
 - :mod:`annotate.cli.reference`: ``reference``;
 - :mod:`annotate.cli.evaluate`: ``eval``;

@@ -1,4 +1,5 @@
-"""``realad embed``, ``realad search`` and ``realad store add-reference`` (registered by :mod:`annotate.cli.main`).
+"""``realad embed``, ``realad search``, ``realad store add-reference`` and ``add-reviews`` (registered by
+:mod:`annotate.cli.main`).
 
 Both turn store errors into one ``error: ...`` line and exit code 2, like the other store commands.
 """
@@ -32,7 +33,7 @@ def _format_hits(hits) -> str:
 
 
 def register(app: typer.Typer, store_app: typer.Typer) -> None:
-    """Add ``embed`` and ``search`` to the ``realad`` app, ``add-reference`` to ``realad store``."""
+    """Add ``embed`` and ``search`` to the ``realad`` app, ``add-reference`` and ``add-reviews`` to ``realad store``."""
 
     @app.command("embed")
     def embed_cmd(
@@ -103,3 +104,27 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
             t = st.sql("SELECT count(*) AS rows, count(ref_dataset) AS matched FROM annotations_ref").to_pylist()[0]
         typer.echo(f"reference stored in {path}: {t['matched']} of {t['rows']} current rows have a reference "
                    f"(columns {', '.join(st.reference_columns or [])})")
+
+    @store_app.command("add-reviews")
+    def add_reviews_cmd(
+        store: str = typer.Argument(..., help="Store folder."),
+        files: list[str] = typer.Argument(..., help="Review file(s) that `realad report --review N`'s page downloaded."),
+    ) -> None:
+        """Keep human verdicts in the store: SQL and where= predicates then see them as review_* columns of
+        the view `annotations_reviewed` (e.g. `review_accepted`: frames a reviewer accepted)."""
+        from annotate.review import read_reviews, verdict_table
+        from store.reviews import add_reviews
+
+        with cli_errors():
+            st = open_for_command(store, False)
+            checked = read_reviews(files, st)  # every file checked before any is kept
+            st.close()
+            for rf in checked:
+                done = add_reviews(store, verdict_table(rf))
+                typer.echo(f"{rf.path}: {done.added} verdict(s) of {rf.reviewer} kept ({done.replaced} older ones "
+                           f"replaced); the store keeps {done.total} from {', '.join(done.reviewers)} in {done.path}")
+            with open_for_command(store, False) as st:
+                t = st.sql("SELECT count(*) FILTER (WHERE reviewed) AS reviewed, count(*) FILTER (WHERE review_accepted) "
+                           "AS accepted FROM annotations_reviewed").to_pylist()[0]
+        typer.echo(f"{t['reviewed']} frame(s) reviewed, {t['accepted']} accepted (every verdict 'right'); where= "
+                   "predicates see the review_* columns, e.g. where=\"review_accepted\"")

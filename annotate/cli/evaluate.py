@@ -34,6 +34,23 @@ def write_disagreements(table: pa.Table, path: str) -> None:
         raise ValueError(f"--disagreements {path}: the file must end in .jsonl, .csv or .parquet")
 
 
+def _human(store: str, files: list[str], skip_bad: bool, reference: tuple | None, as_json: bool) -> str:
+    """``realad eval STORE --human FILE ...``: the figures of :mod:`annotate.review.score`."""
+    from annotate.review import read_reviews, score_reviews
+    from store import open_store
+
+    with open_store(store, skip_bad=skip_bad) as st:
+        for item in st.skipped:
+            typer.echo(f"warning: skipped {item}", err=True)
+        checked = read_reviews(files, st)
+        table, name = None, None
+        if reference:
+            table, info = reference_table(*reference)
+            name = f"the reference from {info.get('path') or info.get('root')}"
+        report = score_reviews(st, checked, table, name)
+    return json.dumps(report.to_dict()) if as_json else report.to_text()
+
+
 def register(app: typer.Typer) -> None:
     """Add ``realad eval`` to the ``realad`` app."""
 
@@ -61,12 +78,17 @@ def register(app: typer.Typer) -> None:
                                                     "(set, key, category, annotation, reference) to this "
                                                     ".jsonl, .csv or .parquet file."),
         skip_bad: bool = typer.Option(False, "--skip-bad", help="Leave out unreadable shards (each is reported)."),
+        human: list[str] | None = typer.Option(None, "--human", help="A review file that `realad report --review N`'s "
+                                                "page downloaded (repeatable: several reviewers, or one reviewer's "
+                                                "sessions): score what people judged instead, per set and field."),
     ) -> None:
         """Agreement, macro-F1, Cohen's kappa, majority baseline and confusion matrices per set and category.
 
         E.g. `realad eval STORE --reference-root /data/nuscenes --source nuscenes --version v1.0-trainval`,
         or `realad eval STORE --set A --against-set B` (model vs model, free vs constrained). With no
-        reference option, the reference the store keeps (`realad store add-reference`).
+        reference option, the reference the store keeps (`realad store add-reference`). With --human FILE:
+        the share of each field reviewers judged right (95% Wilson interval), what they corrected, how often
+        they sided with the annotation against the reference, and their agreement (Cohen's kappa).
         """
         from annotate import reference as ref_module
         from annotate.evaluate import EvalError, compare_sets, evaluate
@@ -83,6 +105,13 @@ def register(app: typer.Typer) -> None:
                                  f"--against-set B (got {' and '.join(given)}); none: the store's own reference")
             if against_set is not None and set_id is None:
                 raise ValueError("--against-set B needs --set A: the set whose annotations are compared with B's")
+            if human:
+                if against_set is not None or plots or disagreements or category or set_id is not None:
+                    raise ValueError("--human FILE scores review files; it takes a --reference or --reference-root "
+                                     "and --json, not --set / --against-set / --category / --plots / --disagreements")
+                typer.echo(_human(store, human, skip_bad, given and (reference, reference_root, source, version, split),
+                                  as_json))
+                return
             with open_store(store, skip_bad=skip_bad) as st:
                 for item in st.skipped:
                     typer.echo(f"warning: skipped {item}", err=True)

@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
         pairs: int = typer.Option(DEFAULT_PAIRS, "--pairs", help="Disagreeing frames shown side by side per pair "
                                   "of sets and against the reference."),
         top: int = typer.Option(10, "--top", help="How many of the most frequent failure reasons to list."),
+        review: int = typer.Option(0, "--review", help="Put a review mode in the page with this many frames to judge "
+                                   "(a seeded sample stratified by set and by disagreement with the reference; "
+                                   "`realad eval STORE --human FILE` scores what it downloads)."),
         reference: str | None = typer.Option(None, "--reference", help="Reference file that `realad reference "
                                                 "--out` wrote (as `realad eval` takes it)."),
         reference_root: str | None = typer.Option(None, "--reference-root", help="Dataset root: compute the "
@@ -45,8 +48,9 @@ def register(app: typer.Typer) -> None:
                 raise ValueError("--source / --version / --split describe --reference-root; give it too")
             st = open_for_command(store, skip_bad)
             result = write_report(st, out, sets=set_ids, sample=sample, seed=seed, where=where, pairs=pairs, top=top,
-                                  reference=ref_table, reference_info=ref_info)
+                                  reference=ref_table, reference_info=ref_info, review=review)
             for note in result.notes:
                 typer.echo(f"note: {note}", err=True)
             typer.echo(f"wrote {result.path} ({result.bytes / 1e6:.2f} MB: {result.frames} gallery frames, "
-                       f"{result.images} images, {result.missing_images} unavailable) in {result.seconds:.1f} s")
+                       + (f"{result.review} frames to review, " if review else "")
+                       + f"{result.images} images, {result.missing_images} unavailable) in {result.seconds:.1f} s")

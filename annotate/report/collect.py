@@ -82,6 +82,19 @@ class SetSection:
     gallery_matching: int  # rows that satisfy --where (all rows without it)
     reference: Comparison | None = None
     refdiff: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {category: reference option}
+    reviewed: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {field: verdict} the store keeps
+
+
+@dataclass
+class ReviewPage:
+    """What review mode shows (``--review N``): the cards drawn and what the download names."""
+
+    sample: Any  # annotate.review.ReviewSample
+    rows: list[dict[str, Any]]  # the current row of each card, in the sample's order
+    reference: dict[str, dict[str, str]]  # key -> {category: reference option} (stated values only)
+    page: dict[str, Any]  # id, seed, sample
+    store: dict[str, Any]  # store.reviews.store_identity and the store's path
+    models: dict[str, str] = field(default_factory=dict)  # set id -> model id, for the cards
 
 
 @dataclass
@@ -95,6 +108,7 @@ class ReportData:
     options: dict[str, Any]
     reference_info: dict[str, Any] | None = None
     notes: list[str] = field(default_factory=list)
+    review: ReviewPage | None = None
 
 
 @dataclass
@@ -108,6 +122,7 @@ class ReportResult:
     missing_images: int
     seconds: float
     notes: list[str]
+    review: int = 0  # cards in review mode
 
 
 # -- sampling and rows --------------------------------------------------------------------------------
@@ -245,10 +260,11 @@ def _comparison(report: Any, st: Store, set_id: str, against: str | None, n: int
 def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int = DEFAULT_SAMPLE, seed: int = 0,
                    where: str | None = None, reference: pa.Table | None = None,
                    reference_info: dict[str, Any] | None = None, pairs: int = DEFAULT_PAIRS,
-                   top: int = 10) -> ReportData:
-    """Gather what the page shows (aggregates over the whole store, samples for the frame lists)."""
-    if sample < 0 or pairs < 0:
-        raise ReportError(f"--sample and the pair count must be >= 0, got {sample} and {pairs}")
+                   top: int = 10, review: int = 0) -> ReportData:
+    """Gather what the page shows (aggregates over the whole store, samples for the frame lists);
+    ``review``: cards in review mode (:mod:`annotate.review.sample`), none by default."""
+    if sample < 0 or pairs < 0 or review < 0:
+        raise ReportError(f"--sample, --review and the pair count must be >= 0, got {sample}, {review} and {pairs}")
     if where is not None:
         _check_where(where)
     stats = store_stats(st, top=top)
@@ -292,6 +308,10 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
     # every row the page shows, fetched at once
     wanted = {(sid, k) for sid in chosen for k in gallery_keys[sid]}
     wanted |= {(sid, r["key"]) for sid in chosen for r in found[sid]}
+    review_ref = _review_reference(st, reference) if review else None
+    drawn = _review_sample(st, review, seed, chosen, review_ref) if review else None
+    if drawn is not None:
+        wanted |= {(c.annotation_set, c.key) for c in drawn.cards}
     comparisons = [(s.stats["id"], s.reference) for s in sections if s.reference is not None]
     comparisons += list(zip(pair_of, pair_list))
     for sid, c in comparisons:
@@ -307,8 +327,70 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
     for sid, c in comparisons:
         c.frames = [(rows[(sid, k)], rows.get((c.against, k)) if c.against else None, c.theirs.get(k, {}))
                     for k in c.keys if (sid, k) in rows]
-    options = {"sets": chosen, "sample": sample, "seed": seed, "where": where, "pairs": pairs, "top": top}
-    return ReportData(stats, sections, pair_list, pair_of, options, reference_info, notes)
+    if st.review_columns is not None:
+        for s_ in sections:
+            s_.reviewed = _stored_verdicts(st, s_.stats["id"], [r["key"] for r in s_.gallery])
+    options = {"sets": chosen, "sample": sample, "seed": seed, "where": where, "pairs": pairs, "top": top,
+               "review": review}
+    page = _review_page(st, drawn, rows, review_ref, options) if drawn is not None else None
+    return ReportData(stats, sections, pair_list, pair_of, options, reference_info, notes, page)
+
+
+# -- review mode ----------------------------------------------------------------------------------------
+
+
+def _review_reference(st: Store, reference: pa.Table | None) -> pa.Table | None:
+    """The reference review cards show: the one given, else the one the store keeps, else none."""
+    from store.references import reference_path
+
+    if reference is not None or not reference_path(st.root).is_file():
+        return reference
+    from annotate.evaluate import stored_reference
+
+    return stored_reference(st)[0]
+
+
+def _review_sample(st: Store, n: int, seed: int, sets: list[str], reference: pa.Table | None) -> Any:
+    from annotate.review import draw_sample
+
+    return draw_sample(st, n, seed=seed, sets=sets, reference=reference)
+
+
+def _review_page(st: Store, drawn: Any, rows: dict[tuple[str, str], dict[str, Any]], ref: pa.Table | None,
+                 options: dict[str, Any]) -> ReviewPage:
+    """The cards' rows and reference values, and the identities the download names."""
+    import hashlib
+    import json
+
+    from annotate.evaluate import check_reference
+    from store.reviews import store_identity
+
+    keys = {c.key for c in drawn.cards}
+    stated: dict[str, dict[str, str]] = {}
+    if ref is not None:
+        table = check_reference(ref)
+        table = table.filter(pc.is_in(table.column("key"), value_set=pa.array(sorted(keys), pa.string())))
+        stated = {r["key"]: {c: r[c] for c in CATEGORIES if r[c] is not None} for r in table.to_pylist()}
+    ident = store_identity(st.root)
+    cards = [[c.annotation_set, c.key] for c in drawn.cards]
+    page_id = hashlib.sha256(json.dumps([ident["id"], options["seed"], options["review"], options["sets"], cards])
+                             .encode()).hexdigest()[:16]
+    return ReviewPage(drawn, [rows[(c.annotation_set, c.key)] for c in drawn.cards], stated,
+                      {"id": page_id, "seed": options["seed"], "sample": options["review"]},
+                      {**ident, "path": str(Path(st.root).resolve())},
+                      {s["id"]: s.get("model_id") for s in st.annotation_sets()})
+
+
+def _stored_verdicts(st: Store, set_id: str, keys: list[str]) -> dict[str, dict[str, str]]:
+    """key -> {field: verdict} of the current verdicts the store keeps on these gallery keys."""
+    from store.reviews import FIELDS
+
+    if not keys:
+        return {}
+    cols = ", ".join(f"review_{f}" for f in FIELDS)
+    found = st.sql(f"SELECT key, {cols} FROM annotations_reviewed WHERE annotation_set = $s AND reviewed "
+                   "AND key IN (SELECT unnest($k))", {"s": set_id, "k": keys}).to_pylist()
+    return {r["key"]: {f: r[f"review_{f}"] for f in FIELDS if r[f"review_{f}"] is not None} for r in found}
 
 
 def write_report(st: Store, out: str | os.PathLike, **options: Any) -> ReportResult:
@@ -322,5 +404,6 @@ def write_report(st: Store, out: str | os.PathLike, **options: Any) -> ReportRes
     text = page.html.encode()
     atomic_write_with(out, lambda fh: fh.write(text))
     return ReportResult(Path(out), len(text), sum(len(s.gallery) for s in data.sets), page.images,
-                        page.missing_images, time.perf_counter() - t0, data.notes + page.notes)
+                        page.missing_images, time.perf_counter() - t0, data.notes + page.notes,
+                        len(data.review.rows) if data.review is not None else 0)
 

@@ -24,10 +24,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from annotate.report.collect import Comparison, ReportData, SetSection
+from annotate.report.collect import Comparison, ReportData, ReviewPage, SetSection
 from schemas import CATEGORIES, OPTIONS
+from store.reviews import FIELDS
 
 THUMB_WIDTH = 320
+#: Review mode shows one frame at a time, larger: its pictures are this wide.
+REVIEW_WIDTH = 720
 THUMB_QUALITY = 72
 INVALID = "(invalid)"
 _HERE = Path(__file__).parent
@@ -68,7 +71,7 @@ class Thumb:
     error: str | None = None
 
 
-def thumbnail(path: str, index: int, width: int = THUMB_WIDTH) -> Thumb:
+def thumbnail(path: str, index: int, width: int = THUMB_WIDTH, prefix: str = "i") -> Thumb:
     """A ``width``-px JPEG of the image at ``path``, or the reason there is none (never raises)."""
     from PIL import Image
 
@@ -83,16 +86,17 @@ def thumbnail(path: str, index: int, width: int = THUMB_WIDTH) -> Thumb:
         img.thumbnail((width, width * 4), Image.Resampling.BILINEAR)
         buf = io.BytesIO()
         img.save(buf, "JPEG", quality=THUMB_QUALITY, optimize=True)
-        return Thumb(f"i{index}", img.width, img.height, base64.b64encode(buf.getvalue()).decode("ascii"))
+        return Thumb(f"{prefix}{index}", img.width, img.height, base64.b64encode(buf.getvalue()).decode("ascii"))
     except Exception as exc:  # noqa: BLE001 - one bad image must never stop a report
         return Thumb(None, error=f"cannot make a thumbnail of {path}: {type(exc).__name__}: {exc}")
 
 
-def thumbnails(paths: Iterable[str], workers: int = 4) -> dict[str, Thumb]:
-    """One :class:`Thumb` per distinct path (decoded in threads: PIL releases the GIL)."""
+def thumbnails(paths: Iterable[str], workers: int = 4, *, width: int = THUMB_WIDTH, prefix: str = "i") -> dict[str, Thumb]:
+    """One :class:`Thumb` per distinct path (decoded in threads: PIL releases the GIL); CSS classes
+    ``<prefix><n>``."""
     unique = list(dict.fromkeys(p for p in paths if p is not None))
     with ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="realad-thumb") as pool:
-        return dict(zip(unique, pool.map(thumbnail, unique, range(len(unique)))))
+        return dict(zip(unique, pool.map(lambda p, i: thumbnail(p, i, width, prefix), unique, range(len(unique)))))
 
 
 # -- pieces -----------------------------------------------------------------------------------------------
@@ -181,7 +185,19 @@ def _strategy(row: dict[str, Any]) -> str:
             else '<div class="strategy muted">(no valid strategy)</div>')
 
 
-def _card(row: dict[str, Any], thumbs: dict[str, Thumb], ref: dict[str, str] | None) -> str:
+def _review_chip(verdicts: dict[str, str] | None) -> str:
+    """What reviewers said of a gallery frame (verdicts the store keeps: ``realad store add-reviews``)."""
+    if not verdicts:
+        return ""
+    counts = {v: sum(1 for x in verdicts.values() if x == v) for v in ("right", "wrong", "unsure", "mixed")}
+    said = " · ".join(f"{n} {v}" for v, n in counts.items() if n)
+    detail = ", ".join(f"{f} {v}" for f, v in verdicts.items())
+    cls = "chip review" + (" wrong" if counts["wrong"] or counts["mixed"] else "")
+    return f'<div class="chips"><span class="{cls}" title="{esc(detail)}" data-reviewed>reviewed: {esc(said)}</span></div>'
+
+
+def _card(row: dict[str, Any], thumbs: dict[str, Thumb], ref: dict[str, str] | None,
+          reviewed: dict[str, str] | None = None) -> str:
     flags = []
     if not (row.get("strategy_valid") and row.get("command_valid")):
         flags.append("invalid")
@@ -191,15 +207,19 @@ def _card(row: dict[str, Any], thumbs: dict[str, Thumb], ref: dict[str, str] | N
         flags.append("regenerated")
     if ref:
         flags.append("refdiff")
+    if reviewed:
+        flags.append("reviewed")
+        if any(v in ("wrong", "mixed") for v in reviewed.values()):
+            flags.append("judged-wrong")
     data = " ".join(f'data-{c}="{esc(row.get(c) if row.get(c) is not None else INVALID)}"' for c in CATEGORIES)
     return (f'<div class="card{" refdiff" if ref else ""}" data-key="{esc(row["key"])}" {data} data-flags="{" ".join(flags)}">'
             f'{_thumb_html(row, thumbs)}<div class="body"><div class="key">{esc(row["key"])}</div>'
-            f'{_chips(row, ref=ref)}{_strategy(row)}'
+            f'{_chips(row, ref=ref)}{_review_chip(reviewed)}{_strategy(row)}'
             f'<div class="meta">attempts: strategy {esc(row.get("strategy_attempts"))}, command {esc(row.get("command_attempts"))}'
             f' · run {esc(row.get("run_id"))}</div>{_problems(row)}{_answers(row)}</div></div>')
 
 
-def _filters(gallery_id: str, with_reference: bool) -> str:
+def _filters(gallery_id: str, with_reference: bool, with_reviews: bool = False) -> str:
     sels = []
     for cat in CATEGORIES:
         opts = "".join(f'<option value="{esc(o)}">{esc(o)}</option>' for o in (*OPTIONS[cat], INVALID))
@@ -207,6 +227,8 @@ def _filters(gallery_id: str, with_reference: bool) -> str:
     flags = [("invalid", "invalid answer"), ("error", "data error"), ("regenerated", "regenerated")]
     if with_reference:
         flags.append(("refdiff", "differs from reference"))
+    if with_reviews:
+        flags += [("reviewed", "reviewed"), ("judged-wrong", "judged wrong by a reviewer")]
     fopts = "".join(f'<option value="{v}">{esc(t)}</option>' for v, t in flags)
     sels.append(f'<label>frames <select data-field="flags"><option value="">all</option>{fopts}</select></label>')
     return (f'<div class="filters" data-gallery="{gallery_id}">{"".join(sels)}'
@@ -328,7 +350,7 @@ def _set_section(s: SetSection, data: ReportData, thumbs: dict[str, Thumb]) -> s
     where = data.options.get("where")
     drawn = (f'{len(s.gallery)} of {s.gallery_matching} frames{" matching " + esc(where) if where else ""}, '
              f'drawn with seed {data.options["seed"]}')
-    cards = "".join(_card(r, thumbs, s.refdiff.get(r["key"])) for r in s.gallery)
+    cards = "".join(_card(r, thumbs, s.refdiff.get(r["key"]), s.reviewed.get(r["key"])) for r in s.gallery)
     ref = ""
     if s.reference is not None:
         c = s.reference
@@ -343,7 +365,7 @@ def _set_section(s: SetSection, data: ReportData, thumbs: dict[str, Thumb]) -> s
             f'<h3>Commands (click a bar to filter the gallery)</h3><div class="charts">{charts}</div>'
             f'<h3>Runs</h3>{_runs_table(s.runs)}'
             f'<h3>Most frequent failures</h3><div class="failures">{_failures(s)}</div>{ref}'
-            f'<h3>Gallery</h3><p class="muted" data-gallery-drawn>{drawn}</p>{_filters(gid, s.reference is not None)}'
+            f'<h3>Gallery</h3><p class="muted" data-gallery-drawn>{drawn}</p>{_filters(gid, s.reference is not None, bool(s.reviewed))}'
             f'<div class="gallery" id="{gid}">{cards}</div></section>')
 
 
@@ -355,6 +377,77 @@ def _pair_section(c: Comparison, a: str, thumbs: dict[str, Thumb]) -> str:
             f'are set {esc(b)}, columns set {esc(a)}.</p>{_comparison_figures(c, b, a)}'
             f'<h3>Frames where they disagree ({len(c.frames)} of {c.disagreeing_keys}, drawn by seed)</h3>'
             + _side_by_side(c, f"set {a}", f"set {b}", thumbs) + "</section>")
+
+
+_STRATUM_TEXT = {"disagrees": "differs from the reference", "agrees": "agrees with the reference",
+                 "no_reference": "no reference"}
+
+
+def _review_field(i: int, name: str, answer: str | None, ref: str | None) -> str:
+    shown = answer if answer is not None else ("(no valid strategy)" if name == "strategy" else INVALID)
+    extra = ""
+    if name in OPTIONS:
+        opts = "".join(f'<option value="{esc(o)}">{esc(o)}</option>' for o in OPTIONS[name] if o != answer)
+        extra = f'<label>should be (c) <select tabindex="-1"><option value="">not given</option>{opts}</select></label>'
+    return (f'<div class="rfield" data-field="{esc(name)}" data-verdict=""><span class="num">{i}</span>'
+            f'<span class="name">{esc(name)}</span><span class="ans">{esc(shown)}</span><span class="verdict"></span>'
+            + (f'<span class="refv">reference: {esc(ref)}</span>' if ref is not None and ref != answer else "")
+            + f'<div class="extra">{extra}<input class="note" type="text" tabindex="-1" placeholder="note (e)" '
+            f'maxlength="2000" autocomplete="off"></div></div>')
+
+
+def _review_card(i: int, card: Any, row: dict[str, Any], ref: dict[str, str], thumbs: dict[str, Thumb],
+                 model: str | None) -> str:
+    answers = _review_answers(row)
+    fields = "".join(_review_field(n, f, answers[f], ref.get(f)) for n, f in enumerate(FIELDS, 1))
+    return (f'<div class="rcard" data-i="{i}" data-key="{esc(card.key)}" data-set="{esc(card.annotation_set)}" '
+            f'data-stratum="{esc(card.stratum)}">{_thumb_html(row, thumbs)}<div class="rbody">'
+            f'<div class="key">{esc(card.key)}</div><div class="meta">set <code>{esc(card.annotation_set)}</code> '
+            f'({esc(model)}) · '
+            f'<span class="stratum {esc(card.stratum)}">{esc(_STRATUM_TEXT.get(card.stratum, card.stratum))}</span></div>'
+            f'<div class="rfields">{fields}</div>{_problems(row)}{_answers(row)}</div></div>')
+
+
+def _review_answers(row: dict[str, Any]) -> dict[str, str | None]:
+    """The answers a reviewer judges (null: no valid one), as the download names them."""
+    valid = bool(row.get("command_valid"))
+    return {**{c: row.get(c) if valid else None for c in CATEGORIES}, "strategy": row.get("strategy_text")}
+
+
+_REVIEW_KEYS = ("<kbd>1</kbd>-<kbd>5</kbd> field · <kbd>y</kbd> right · <kbd>n</kbd> wrong · <kbd>u</kbd> unsure "
+                "(y and u move on to the next field) · <kbd>c</kbd> what it should be · <kbd>e</kbd> note "
+                "(<kbd>Enter</kbd> back) · <kbd>Backspace</kbd> clear · <kbd>&larr;</kbd> <kbd>&rarr;</kbd> frame · "
+                "<kbd>&uarr;</kbd> <kbd>&darr;</kbd> field · <kbd>d</kbd> download · <kbd>Esc</kbd> leave")
+
+
+def _review_section(r: ReviewPage, thumbs: dict[str, Thumb]) -> str:
+    strata = "; ".join(f'set <code>{esc(sid)}</code>: ' + ", ".join(
+        f'{v["drawn"]} of {v["frames"]} that {esc(_STRATUM_TEXT[x]).replace("differs", "differ").replace("agrees", "agree")}'
+        for x, v in per.items()) for sid, per in r.sample.strata.items())
+    cards = "".join(_review_card(i, c, row, r.reference.get(c.key, {}), thumbs, r.models.get(c.annotation_set))
+                    for i, (c, row) in enumerate(zip(r.sample.cards, r.rows)))
+    return (f'<section class="block review" id="review" tabindex="-1"><h2>Review</h2>'
+            f'<p class="muted">{len(r.sample.cards)} frames to judge, drawn with seed {r.sample.seed} and stratified '
+            f'by set and by the reference ({strata or "none"}). Judge each command and the strategy as right, wrong '
+            'or unsure; the work stays in this browser until you download it, and <code>realad eval STORE --human '
+            'FILE</code> scores it.</p><button type="button" class="review-start">Start reviewing (r)</button>'
+            '<div class="review-bar"><label>reviewer <input id="review-name" type="text" autocomplete="off" '
+            'maxlength="100" placeholder="your name, then Enter"></label><div class="progress"><div class="progress-fill">'
+            '</div></div><span class="progress-text"></span><button type="button" class="review-download">'
+            'Download reviews (d)</button><button type="button" class="review-exit">Leave review (Esc)</button></div>'
+            f'<p class="review-help">{_REVIEW_KEYS}</p><p class="review-msg" role="status"></p>'
+            f'<div class="deck">{cards}</div><div class="review-nav"><button type="button" class="review-prev" '
+            'tabindex="-1">&larr; previous</button><span class="review-pos"></span><button type="button" '
+            'class="review-next" tabindex="-1">next &rarr;</button></div></section>')
+
+
+def _review_data(r: ReviewPage) -> dict[str, Any]:
+    """What the script needs to write the review file (annotate.review.fileformat)."""
+    from annotate.review import FORMAT, VERSION
+
+    return {"format": FORMAT, "version": VERSION, "page": r.page, "store": r.store, "fields": list(FIELDS),
+            "cards": [{"key": c.key, "annotation_set": c.annotation_set, "answers": _review_answers(row)}
+                      for c, row in zip(r.sample.cards, r.rows)]}
 
 
 def _reference_text(info: dict[str, Any]) -> str:
@@ -370,18 +463,24 @@ def render(data: ReportData) -> Page:
             paths += [own["image_path"] for own, _, _ in s.reference.frames]
     paths += [own["image_path"] for c in data.pairs for own, _, _ in c.frames]
     thumbs = thumbnails(paths)
-    missing = {p: t.error for p, t in thumbs.items() if t.css_class is None}
+    review_thumbs = (thumbnails([r["image_path"] for r in data.review.rows], width=REVIEW_WIDTH, prefix="r")
+                     if data.review is not None else {})
+    missing = {p: t.error for p, t in [*thumbs.items(), *review_thumbs.items()] if t.css_class is None}
     notes = list(data.notes)
     if missing:
         first = next(iter(missing.values()))
         notes.append(f"{len(missing)} of {len(thumbs)} images could not be shown (placeholders in the gallery); "
                      f"first: {first}")
     st = data.stats
-    css = (_HERE / "report.css").read_text()
+    from annotate.review import page_asset
+
+    css = (_HERE / "report.css").read_text() + page_asset("review.css")
     js = (_HERE / "report.js").read_text()
+    if data.review is not None:  # still one script, whose hash the content-security policy names
+        js += "\n" + page_asset("review.js")
     image_css = "".join(f'.{t.css_class}{{background-image:url("data:image/jpeg;base64,{t.data}")}}\n'
-                        for t in thumbs.values() if t.css_class)
-    toc = "".join(f'<a href="#set-{esc(s.stats["id"])}">{esc(s.stats["id"])} ({esc(s.stats.get("model_id"))})</a>'
+                        for t in [*thumbs.values(), *review_thumbs.values()] if t.css_class)
+    toc = ('<a href="#review">Review</a>' if data.review is not None else "") + "".join(f'<a href="#set-{esc(s.stats["id"])}">{esc(s.stats["id"])} ({esc(s.stats.get("model_id"))})</a>'
                   for s in data.sets)
     opts = data.options
     summary = _kv([
@@ -400,6 +499,11 @@ def render(data: ReportData) -> Page:
     if not data.sets:
         body = '<section class="block"><p>The store holds no annotations yet.</p></section>'
     body += "".join(_pair_section(c, a, thumbs) for c, a in zip(data.pairs, data.pair_of))
+    review, review_json = "", ""
+    if data.review is not None:
+        review = _review_section(data.review, review_thumbs)
+        review_json = (f'<script type="application/json" id="realad-review-data">{script_json(_review_data(data.review))}'
+                       "</script>")
     embedded = script_json({"stats": st, "options": opts, "notes": notes})
     page = (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
@@ -409,6 +513,8 @@ def render(data: ReportData) -> Page:
         f'<title>realad report: {esc(st["store"])}</title><style>{css}\n{image_css}</style></head><body>'
         f'<header class="top"><h1>realad report</h1><div class="sub"><code>{esc(st["store"])}</code> · '
         f'{st["rows"]} rows · {st["keys"]} keys · {len(st["annotation_sets"])} annotation set(s)</div></header>'
-        f'<nav class="toc">{toc}</nav><main>{notes_html}<section class="block"><h2>Store</h2>{summary}</section>{body}</main>'
-        f'<script type="application/json" id="realad-report-data">{embedded}</script><script>{js}</script></body></html>\n')
-    return Page(page, sum(1 for t in thumbs.values() if t.css_class), len(missing), notes)
+        f'<nav class="toc">{toc}</nav><main>{notes_html}{review}<section class="block"><h2>Store</h2>{summary}</section>'
+        f'{body}</main><script type="application/json" id="realad-report-data">{embedded}</script>{review_json}'
+        f'<script>{js}</script></body></html>\n')
+    images = sum(1 for t in [*thumbs.values(), *review_thumbs.values()] if t.css_class)
+    return Page(page, images, len(missing), notes)

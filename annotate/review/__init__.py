@@ -9,6 +9,8 @@
 The store keeps verdicts with ``realad store add-reviews`` (:mod:`store.reviews`), where SQL and
 ``where=`` predicates see them (``review_accepted``, ``review_direction``, ...).
 """
+from pathlib import Path
+
 from annotate.review.fileformat import (
     FORMAT,
     VERSION,
@@ -23,8 +25,14 @@ from annotate.review.fileformat import (
 from annotate.review.sample import Card, ReviewSample, allocate, draw_sample
 from annotate.review.score import HumanReport, score_reviews
 
+
+def page_asset(name: str) -> str:
+    """``review.css`` or ``review.js``: review mode's style and script, which the report inlines into its page."""
+    return (Path(__file__).parent / name).read_text()
+
+
 __all__ = [
     "FORMAT", "VERSION", "Card", "HumanReport", "ReviewFile", "ReviewFileError", "ReviewSample", "Verdict",
-    "allocate", "check_against_store", "draw_sample", "read_review_file", "read_reviews", "score_reviews",
+    "allocate", "check_against_store", "page_asset", "draw_sample", "read_review_file", "read_reviews", "score_reviews",
     "verdict_table",
 ]
