@@ -6,6 +6,9 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+# a real headless Chromium (Debian's, driven by playwright) for the page tests (tests/browser_fixtures.py)
+from browser_fixtures import browser  # noqa: E402,F401
+
 # a real `transformers serve` and the demo dataset, shared by the whole session (tests/serving_fixtures.py)
 from serving_fixtures import demo_nuscenes, demo_server  # noqa: E402,F401
 

@@ -11,7 +11,6 @@ import base64
 import datetime as dt
 import io
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -19,6 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from browser_fixtures import CHROMIUM, Opened
 from PIL import Image
 from store_rows import ENCODER, expected_choices, make_rows, set_fields
 from typer.testing import CliRunner
@@ -40,7 +40,6 @@ HOSTILE_ERROR = "no Direction Control line </script><script>window.__pwned = 3</
 SID_A = set_fields(model_id="test/model-a")["annotation_set"]
 SID_B = set_fields(model_id="test/model-b")["annotation_set"]
 T0 = dt.datetime(2026, 3, 1, tzinfo=dt.timezone.utc)
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 runner = CliRunner()
 
 
@@ -80,42 +79,6 @@ def store(tmp_path_factory) -> Path:
         r["image_path"] = str(images / f"{r['key']}.jpg")
     wb.write(rows_to_table(rows_b, DIM, ENCODER))
     return root
-
-
-@pytest.fixture(scope="module")
-def browser():
-    """One headless Chromium for the module (Debian's executable; playwright downloads nothing)."""
-    playwright = pytest.importorskip("playwright.sync_api", reason="playwright is in the dev extra")
-    if not os.path.exists(CHROMIUM):
-        pytest.skip("no chromium executable (.ci/run installs Debian's chromium)")
-    with playwright.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
-        yield b
-        b.close()
-
-
-class Opened:
-    """A report opened in the browser, with what went wrong while it loaded."""
-
-    def __init__(self, browser, path: Path, width: int = 1400, height: int = 1000) -> None:
-        self.page = browser.new_page(viewport={"width": width, "height": height})
-        self.errors: list[str] = []
-        self.requests: list[str] = []
-        self.page.on("pageerror", lambda e: self.errors.append(f"pageerror: {e}"))
-        self.page.on("console", lambda m: self.errors.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
-        self.page.on("request", lambda r: self.requests.append(r.url))
-        self.page.goto(path.resolve().as_uri())
-        self.page.wait_for_selector("html[data-report-ready='1']", timeout=10_000)
-
-    def texts(self, selector: str) -> list[str]:
-        return self.page.eval_on_selector_all(selector, "els => els.map(e => e.textContent)")
-
-    def visible_keys(self, gallery: str) -> list[str]:
-        return self.page.eval_on_selector_all(
-            f"#{gallery} .card", "els => els.filter(e => e.offsetParent !== null).map(e => e.dataset.key)")
-
-    def close(self) -> None:
-        self.page.close()
 
 
 def report(store: Path, out: Path, *args: str) -> Path:
