@@ -1,4 +1,4 @@
-"""A store to review and review files written by hand (shared by the review tests).
+"""A store to review, review files written by hand, and a reviewer at the page (shared by the review tests).
 
 The files are built here from the format's description (``annotate.review.fileformat``), not by the
 code under test, so a test that reads one checks the reader against the documented format.
@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from browser_fixtures import Opened
 from store_rows import ENCODER, expected_choices, make_rows, set_fields
 
 from schemas import CATEGORIES, OPTIONS, rows_to_table
@@ -78,10 +79,51 @@ def verdict(key: str, field: str, verdict: str, *, sid: str = SID_A, corrected: 
 def review_doc(store: Path, reviewer: str, verdicts: list[dict[str, Any]]) -> dict[str, Any]:
     ident = store_identity(store)
     return {"format": "realad-reviews", "version": 1, "reviewer": reviewer, "saved_at": "2026-12-18T10:05:00.000Z",
-            "page": {"id": "p" * 16, "written_at": "2026-12-18T09:00:00Z", "seed": 0, "sample": len(verdicts)},
+            "page": {"id": "p" * 16, "seed": 0, "sample": len(verdicts)},
             "store": {**ident, "path": str(store)}, "verdicts": verdicts}
 
 
 def write_review(path: Path, store: Path, reviewer: str, verdicts: list[dict[str, Any]]) -> Path:
     path.write_text(json.dumps(review_doc(store, reviewer, verdicts), indent=1))
     return path
+
+
+class Reviewer:
+    """A page in its own browser context (its own local storage), driven by the keyboard only."""
+
+    def __init__(self, browser, path: Path) -> None:
+        self.context = browser.new_context(accept_downloads=True, viewport={"width": 1400, "height": 1000})
+        self.path = path
+        self.opened = Opened(self.context, path)
+        self.page = self.opened.page
+        self.page.wait_for_selector("#review[data-review-ready='1']")
+
+    def keys(self, *keys: str) -> None:
+        for k in keys:
+            self.page.keyboard.press(k)
+
+    def data(self) -> dict:
+        return json.loads(self.page.text_content("#realad-review-data"))
+
+    def verdicts_shown(self) -> dict[tuple[int, str], str]:
+        got = self.page.eval_on_selector_all(
+            ".rcard .rfield[data-verdict]:not([data-verdict=''])",
+            "els => els.map(e => [e.closest('.rcard').dataset.i, e.dataset.field, e.dataset.verdict])")
+        return {(int(i), f): v for i, f, v in got}
+
+    def reopen(self) -> None:
+        """Close the tab and open the page again in the same browser profile."""
+        self.opened.close()
+        self.opened = Opened(self.context, self.path)
+        self.page = self.opened.page
+        self.page.wait_for_selector("#review[data-review-ready='1']")
+
+    def download(self, out: Path) -> Path:
+        with self.page.expect_download() as dl:
+            self.keys("d")
+        assert dl.value.suggested_filename.startswith("reviews-") and dl.value.suggested_filename.endswith(".json")
+        dl.value.save_as(out)
+        return out
+
+    def close(self) -> None:
+        self.context.close()

@@ -96,6 +96,8 @@ def write_demo_dataset(root: Path, frames: int) -> list[str]:
 
 
 DEMO_MARKER = ".realad-demo"
+#: Frames the demo's report puts in its review mode (``realad report --review``).
+DEMO_REVIEW = 12
 #: Said by every demo run: what the bundled model was and was not taught.
 PROBS_NOTE = ("the demo model answers the paper's strategy prompt and its one-hot command prompt (free and constrained "
               "modes); it was never taught the probability prompt, so `--command-mode probs` with `--model demo` "
@@ -180,8 +182,11 @@ def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=p
 
     with open_store(store_dir) as st:  # the same page as `realad report STORE --reference-root ROOT ...`
         page = write_report(st, out / "report.html", reference=reference,
-                            reference_info={"root": str(root), "source": "nuscenes", "version": "v1.0-mini"})
+                            reference_info={"root": str(root), "source": "nuscenes", "version": "v1.0-mini"},
+                            review=min(DEMO_REVIEW, len(rows)))
     echo(f"\nA page to look at (figures, charts, failures, a gallery against the reference): {page.path}")
+    echo(f"  with a review mode (press r in it) of {page.review} frames to judge by keyboard; its download is scored by "
+         f"`realad eval {store_dir} --human FILE` and kept by `realad store add-reviews {store_dir} FILE`")
     key = rows[0]["key"] if rows else "KEY"
     echo("\nNext, try:")
     echo(f'  realad query {store_dir} "SELECT speed, emergency, count(*) AS n FROM annotations GROUP BY ALL ORDER BY n DESC"')
@@ -195,6 +200,7 @@ def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=p
         "agreement": {cat: agree[cat] / n for cat in schemas.CATEGORIES},
         "quality": quality.to_dict(),  # realad eval's figures against the recorded motion
         "report": str(page.path),
+        "review": page.review,  # frames in the page's review mode
         "store": str(store_dir),
         "root": str(root),
     }

@@ -172,8 +172,8 @@ def _text(rep: HumanReport) -> Iterable[str]:
                              f"{r['reference_wrong']}/{settled} ({_pct(r['reference_error_rate'])})",
                              _ci(r["reference_error_ci95"])))
             yield from _table(rows)
-        for f, s in fields.items():
-            if f not in OPTIONS or not (s.right or s.wrong):
+        for f, s in fields.items():  # a field with no 'wrong' has only its diagonal (--json gives every matrix)
+            if f not in OPTIONS or not s.wrong:
                 continue
             c = s.to_dict()["confusion"]
             yield f"  {f}: rows annotation, columns what the reviewer says it should be"

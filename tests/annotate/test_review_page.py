@@ -5,7 +5,9 @@ figures computed here by hand (Wilson intervals and Cohen's kappa from their for
 a note stays text; reviewed cards are marked once the store keeps the verdicts.
 
 Run as a script, it writes the docs' picture of review mode from a store:
-``python tests/annotate/test_review_page.py STORE docs/review.png`` (the demo store: ``realad-demo/store``).
+``PYTHONPATH=tests python tests/annotate/test_review_page.py STORE docs/review.png [realad report options]``
+(the demo store ``realad-demo/store`` with ``--reference-root realad-demo/nuscenes --source nuscenes
+--version v1.0-mini``).
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from pathlib import Path
 import pyarrow as pa
 import pytest
 from browser_fixtures import ARGS, CHROMIUM, Opened
-from review_rows import SID_A, answer, build_store, reference_rows
+from review_rows import SID_A, Reviewer, answer, build_store, reference_rows
 from typer.testing import CliRunner
 
 from annotate.cli import app
@@ -63,47 +65,6 @@ def kappa(a: list[str], b: list[str]) -> float | None:
     observed = sum(x == y for x, y in zip(a, b)) / n
     chance = sum((a.count(lab) / n) * (b.count(lab) / n) for lab in set(a) | set(b))
     return None if chance == 1 else (observed - chance) / (1 - chance)
-
-
-class Reviewer:
-    """A page in its own browser context (its own local storage), driven by the keyboard only."""
-
-    def __init__(self, browser, path: Path) -> None:
-        self.context = browser.new_context(accept_downloads=True, viewport={"width": 1400, "height": 1000})
-        self.path = path
-        self.opened = Opened(self.context, path)
-        self.page = self.opened.page
-        self.page.wait_for_selector("#review[data-review-ready='1']")
-
-    def keys(self, *keys: str) -> None:
-        for k in keys:
-            self.page.keyboard.press(k)
-
-    def data(self) -> dict:
-        return json.loads(self.page.text_content("#realad-review-data"))
-
-    def verdicts_shown(self) -> dict[tuple[int, str], str]:
-        got = self.page.eval_on_selector_all(
-            ".rcard .rfield[data-verdict]:not([data-verdict=''])",
-            "els => els.map(e => [e.closest('.rcard').dataset.i, e.dataset.field, e.dataset.verdict])")
-        return {(int(i), f): v for i, f, v in got}
-
-    def reopen(self) -> None:
-        """Close the tab and open the page again in the same browser profile."""
-        self.opened.close()
-        self.opened = Opened(self.context, self.path)
-        self.page = self.opened.page
-        self.page.wait_for_selector("#review[data-review-ready='1']")
-
-    def download(self, out: Path) -> Path:
-        with self.page.expect_download() as dl:
-            self.keys("d")
-        assert dl.value.suggested_filename.startswith("reviews-") and dl.value.suggested_filename.endswith(".json")
-        dl.value.save_as(out)
-        return out
-
-    def close(self) -> None:
-        self.context.close()
 
 
 def _expected(cards: list[dict], said: list[tuple[int, str, str, str | None, str]]) -> list[dict]:
@@ -286,7 +247,7 @@ def test_screenshot_of_review_mode(browser, page_file, tmp_path):
         assert len(im.convert("RGB").resize((140, 86)).getcolors(maxcolors=1 << 16) or []) > 100
 
 
-if __name__ == "__main__":  # python tests/annotate/test_review_page.py STORE OUT.png [realad report options]
+if __name__ == "__main__":  # PYTHONPATH=tests python tests/annotate/test_review_page.py STORE OUT.png [options]
     from PIL import Image
     from playwright.sync_api import sync_playwright
 
