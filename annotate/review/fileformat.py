@@ -109,7 +109,7 @@ def _time(text: str, fail: Any, what: str) -> dt.datetime:
     return t.astimezone(dt.timezone.utc)
 
 
-def _decode(path: Path) -> Any:
+def _decode(path: Path) -> tuple[Any, bytes]:
     def fail(why: str) -> None:
         raise ReviewFileError(f"{path}: {why}")
 
@@ -129,7 +129,7 @@ def _decode(path: Path) -> Any:
     except UnicodeDecodeError as exc:
         fail(f"not a text file (byte {exc.start} is not UTF-8): not a review file")
     try:
-        return json.loads(text)
+        return json.loads(text), raw
     except json.JSONDecodeError as exc:
         rest = text[exc.pos:].strip()
         if (exc.pos >= len(text.rstrip()) or exc.msg.startswith("Unterminated string")
@@ -146,7 +146,7 @@ def read_review_file(path: str | os.PathLike) -> ReviewFile:
     def fail(why: str) -> None:
         raise ReviewFileError(f"{path}: {why}")
 
-    data = _decode(path)
+    data, raw = _decode(path)
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         got = (f"\"format\": {json.dumps(data.get('format'))[:40]}" if isinstance(data, dict) and "format" in data
                else f"a JSON {type(data).__name__ if not isinstance(data, dict) else 'object'} without it")
@@ -187,7 +187,7 @@ def read_review_file(path: str | os.PathLike) -> ReviewFile:
         seen[ident] = i
         verdicts.append(Verdict(v["key"], v["annotation_set"], v["field"], v["verdict"], v["corrected"], v["note"],
                                 _time(v["time"], fail, f"{what}: time"), v["annotation"]))
-    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    sha = hashlib.sha256(raw).hexdigest()
     return ReviewFile(path, sha, reviewer, saved_at, dict(data["page"]), dict(data["store"]), verdicts)
 
 

@@ -197,6 +197,10 @@
       return;
     }
     var k = ev.key;
+    if (!cards.length && k !== "Escape") {
+      say("This page has no frames to review (realad report --review N draws frames whose command is valid).");
+      return;
+    }
     var handled = true;
     if (/^[1-9]$/.test(k) && Number(k) <= FIELDS.length) {
       state.field = Number(k) - 1; save(); render();
@@ -258,6 +262,10 @@
   section.querySelector(".review-prev").addEventListener("click", function () { move(-1, 0); });
   section.querySelector(".review-next").addEventListener("click", function () { move(1, 0); });
 
+  // another tab of the same page saved: take its work, so neither tab overwrites the other's
+  window.addEventListener("storage", function (ev) {
+    if (ev.key === storeKey) { load(); nameInput.value = state.reviewer; render(); }
+  });
   load();
   nameInput.value = state.reviewer;
   render();
