@@ -23,8 +23,10 @@ from typing import Any
 
 import pyarrow as pa
 
+from annotate.evaluate import check_reference, stored_reference
 from schemas import CATEGORIES
 from store import Store
+from store.references import reference_path
 
 STRATA: tuple[str, ...] = ("disagrees", "agrees", "no_reference")
 _REF = "_realad_review_reference"
@@ -86,9 +88,6 @@ def draw_sample(st: Store, n: int, *, seed: int = 0, sets: Sequence[str] | None 
     ``reference``: a checked reference table (``key`` and the four categories); None: the one the
     store keeps, if any, else none (every frame is ``no_reference``).
     """
-    from annotate.evaluate import check_reference, stored_reference
-    from store.references import reference_path
-
     if n < 0:
         raise ValueError(f"--review must be >= 0 cards, got {n}")
     chosen = list(dict.fromkeys(st.resolve_set(s) for s in sets)) if sets else [s["id"] for s in st.annotation_sets()]

@@ -38,10 +38,12 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from annotate.evaluate import check_reference, figures, stored_reference, wilson_interval
 from annotate.review.fileformat import ReviewFile
 from annotate.review.sample import STRATA
 from schemas import CATEGORIES, OPTIONS
 from store import Store
+from store.references import reference_path
 from store.reviews import FIELDS, VERDICTS
 
 NONE_GIVEN = "(none given)"
@@ -64,8 +66,6 @@ class FieldScore:
         return self.right + self.wrong + self.unsure
 
     def to_dict(self) -> dict[str, Any]:
-        from annotate.evaluate import wilson_interval
-
         def share(right: int, wrong: int) -> dict[str, Any]:
             n = right + wrong
             ci = wilson_interval(right, n)
@@ -215,9 +215,6 @@ def score_reviews(st: Store, files: Sequence[ReviewFile], reference: pa.Table | 
 
     ``reference``: a checked reference table; None: the one the store keeps, if any.
     """
-    from annotate.evaluate import check_reference, figures, stored_reference
-    from store.references import reference_path
-
     if reference is None and reference_path(st.root).is_file():
         reference, info = stored_reference(st)
         reference_name = reference_name or f"the reference the store keeps ({info['stored']})"
