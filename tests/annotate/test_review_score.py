@@ -3,6 +3,7 @@
 reviewers, each computed here by hand from the verdicts the test wrote."""
 from __future__ import annotations
 
+import json
 import math
 
 import pyarrow as pa
@@ -172,3 +173,29 @@ def test_three_reviewers_give_pairwise_kappas_and_their_mean(store, tmp_path):
     expected = {(a, b): kappa(labels[a], labels[b]) for a, b in (("ana", "ben"), ("ana", "cem"), ("ben", "cem"))}
     assert pairs == pytest.approx(expected)
     assert rep.light_kappa["direction"] == pytest.approx(sum(expected.values()) / 3)
+
+
+# -- the commands -----------------------------------------------------------------------------------------
+
+
+def test_eval_human_and_add_reviews_refuse_in_one_line_and_keep_nothing(store, tmp_path):
+    from typer.testing import CliRunner
+
+    from annotate.cli import app
+    from store.reviews import read_stored_reviews
+
+    runner = CliRunner()
+    good = write_review(tmp_path / "good.json", store, "ana", [verdict(KEYS[0], "direction", "right")])
+    other_store = build_store(tmp_path / "other")
+    foreign = write_review(tmp_path / "other.json", other_store, "ana", [verdict(KEYS[0], "direction", "right")])
+    for args, words in ((["eval", str(store), "--human", str(foreign)], "reviews of another store"),
+                        (["eval", str(store), "--human", str(good), "--set", SID_A], "--human FILE scores review files"),
+                        (["store", "add-reviews", str(store), str(good), str(foreign)], "reviews of another store")):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, res.output
+        lines = res.output.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], res.output
+    assert read_stored_reviews(store) is None  # the good file was not kept either: every file is checked first
+    res = runner.invoke(app, ["eval", str(store), "--human", str(good), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["sets"][SID_A]["direction"]["right"] == 1
