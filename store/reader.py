@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 from schemas import CATEGORIES, ONEHOT_SIZE, PROB_SIZE
 from store import sidecar
 from store.arrays import fill
-from store.confine import check_statements, confine
+from store.confine import check_statements, confine, connect
 from store.embedfn import StoreEncoder, uses_embed
 from store.errors import AnnotationSetError, MissingKeysError, PredicateError, StoreError
 from store.keyindex import KeyIndex
@@ -274,13 +274,13 @@ class Store:
         if self._con is None or self._con_pid != os.getpid():
             if self._con is not None:
                 _INHERITED.append(self._con)  # the parent's: closing it here could hang
-            con = duckdb.connect(":memory:")
-            create_views(con, [str(s.path) for s in self.shards], [s.file for s in self.shards], self.embedding_dim)
+            con, names = connect([str(s.path) for s in self.shards])  # shards read-only, through store.confine
+            create_views(con, names, [s.file for s in self.shards], self.embedding_dim)
             self.encoder.register(con)  # embed(text): loads the encoder only when a query calls it
             self._ref_columns = attach_reference(con, self.root)  # view annotations_ref, if any
             base = REFERENCE_VIEW if self._ref_columns is not None else "annotations"
             self._review_columns = attach_reviews(con, self.root, base)  # view annotations_reviewed, if any
-            confine(con, [str(s.path) for s in self.shards], allow_files=self.allow_files)
+            confine(con, names, allow_files=self.allow_files)
             self._con, self._con_pid = con, os.getpid()
         return self._con
 

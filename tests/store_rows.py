@@ -8,6 +8,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -73,3 +74,13 @@ def make_rows(keys: Sequence[str], dim: int, *, salt: str = "", invalid: Sequenc
 def make_table(keys: Sequence[str], dim: int, encoder_id: str = ENCODER, **kw: Any) -> pa.Table:
     """:func:`make_rows` as a table of the annotation schema."""
     return rows_to_table(make_rows(keys, dim, encoder_id=encoder_id, **kw), dim, encoder_id)
+
+
+def write_small_store(root: Path, dim: int = 8) -> Path:
+    """A store of 16 keys ``k0`` .. ``k15`` in two shards (10 + 6 rows), one annotation set."""
+    from store import StoreWriter
+
+    w = StoreWriter(root, embedding_dim=dim, encoder_id=ENCODER, run_id="r1")
+    w.write(make_table([f"k{i}" for i in range(10)], dim))
+    w.write(make_table([f"k{i}" for i in range(10, 16)], dim))
+    return root

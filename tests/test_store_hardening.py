@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from store_rows import ENCODER, expected_embedding, make_table
+from store_rows import ENCODER, expected_embedding, make_table, write_small_store
 from typer.testing import CliRunner
 
 from annotate.cli import app
@@ -89,11 +89,7 @@ runner = CliRunner()
 
 @pytest.fixture()
 def small_store(tmp_path) -> Path:
-    root = tmp_path / "store"
-    w = StoreWriter(root, embedding_dim=DIM, encoder_id=ENCODER, run_id="r1")
-    w.write(make_table([f"k{i}" for i in range(10)], DIM))
-    w.write(make_table([f"k{i}" for i in range(10, 16)], DIM))
-    return root
+    return write_small_store(tmp_path / "store", DIM)
 
 
 def _one_error_line(result) -> str:

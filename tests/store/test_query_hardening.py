@@ -1,0 +1,187 @@
+"""What a store query may do (issue 18, items 1, 6, 7, 16, 19, 20): DuckDB's own parser decides
+which statements run, the connection cannot open a local file whatever the text, no extension is
+ever fetched, bad arguments get one line. Real DuckDB, real Parquet, real CLI, a real HTTP server."""
+from __future__ import annotations
+
+import http.server
+import threading
+from pathlib import Path
+
+import pytest
+from store_rows import write_small_store
+from typer.testing import CliRunner
+
+from annotate.cli import app
+from store import StoreError, open_store
+
+runner = CliRunner()
+DIM = 8
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture()
+def small_store(tmp_path) -> Path:
+    return write_small_store(tmp_path / "store", DIM)
+
+
+def _files(root: Path) -> dict[Path, bytes]:
+    return {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def _one_error_line(result) -> str:
+    assert result.exit_code == 2, (result.exit_code, result.output)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in result.output, result.output
+    return lines[0]
+
+
+def _shard(root: Path) -> Path:
+    return sorted((root / "shards").glob("*.parquet"))[0]
+
+
+# -- item 1: EXPLAIN ANALYZE COPY rewrote a shard ----------------------------------------------------------
+
+@pytest.mark.parametrize("template", [
+    "EXPLAIN ANALYZE COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+    "explain analyse COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+    "EXPLAIN (ANALYZE) COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+    "EXPLAIN /* note */ (ANALYZE, FORMAT json) COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+    "EXPLAIN ANALYZE COPY (SELECT 42 AS x) TO '{dotdot}' (FORMAT csv, USE_TMP_FILE false)",
+    "SELECT 1; EXPLAIN ANALYZE COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+    "COPY (PIVOT annotations ON speed USING count(*)) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+])
+def test_explain_analyze_copy_cannot_rewrite_a_shard(small_store, template):
+    shard = _shard(small_store)
+    sql = template.format(shard=shard, dotdot=small_store / "shards" / ".." / "shards" / shard.name)
+    before = _files(small_store)
+    line = _one_error_line(runner.invoke(app, ["query", str(small_store), sql]))
+    assert "refused" in line and "COPY" in line, line
+    with open_store(small_store) as st, pytest.raises(StoreError, match="refused"):
+        st.sql(sql)
+    assert _files(small_store) == before
+    ok = runner.invoke(app, ["query", str(small_store), "SELECT count(*) AS n FROM annotations", "--format", "csv"])
+    assert ok.exit_code == 0 and ok.stdout == "n\n16\n", ok.output
+
+
+def test_the_connection_itself_cannot_write_or_list_local_files_whatever_the_text(small_store, tmp_path):
+    """The statement check aside, the confined connection opens no local file: the shards are read
+    through a read-only file system of ours, and DuckDB's LocalFileSystem is off."""
+    shard, before = _shard(small_store), _files(small_store)
+    with open_store(small_store) as st:
+        con = st.connection()  # bypasses check_statements on purpose
+        for sql in (f"COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
+                    f"COPY (SELECT 42 AS x) TO 'realadstore://{shard}' (FORMAT csv, USE_TMP_FILE false)",
+                    f"COPY (SELECT 1 AS x) TO '{tmp_path / 'x.csv'}'", f"SELECT * FROM glob('{small_store}/*')",
+                    "SELECT * FROM read_text('realadstore:///etc/hostname')"):
+            with pytest.raises(Exception) as exc:
+                con.execute(sql)
+            assert "ermission" in str(exc.value) or "read-only" in str(exc.value), (sql, exc.value)
+        assert con.sql("SELECT count(*) FROM annotations").fetchall() == [(16,)]
+    assert _files(small_store) == before and not (tmp_path / "x.csv").exists()
+
+
+@pytest.mark.parametrize("sql, rows", [
+    ("SELECT count(*) AS n FROM annotations", 1), ("FROM annotations SELECT key LIMIT 3", 3), ("VALUES (1), (2)", 2),
+    ("WITH a AS (SELECT key FROM annotations) SELECT count(*) FROM a", 1),
+    ("EXPLAIN SELECT key FROM annotations", 1), ("EXPLAIN ANALYZE SELECT count(*) FROM annotations", 1),
+    ("DESCRIBE annotations", None), ("SUMMARIZE SELECT speed FROM annotations", 1), ("SHOW TABLES", None),
+    ("UNPIVOT (SELECT key, speed, direction FROM annotations) ON speed, direction INTO NAME c VALUE v", 32),
+    ("SELECT 1 -- a trailing comment", 1),
+])
+def test_reading_statements_run(small_store, sql, rows):
+    with open_store(small_store) as st:
+        got = st.sql(sql)
+    assert rows is None or got.num_rows == rows
+
+
+@pytest.mark.parametrize("sql, kind", [
+    ("CREATE TEMP TABLE t AS SELECT 1", "CREATE"), ("SET threads = 1", "SET"), ("PRAGMA version", "PRAGMA"),
+    ("CALL pragma_version()", "CALL"), ("CHECKPOINT", "CALL"), ("INSERT INTO annotations SELECT * FROM annotations", "INSERT"),
+    ("CREATE TABLE t AS PIVOT annotations ON speed USING count(*)", "CREATE (with a PIVOT inside)"),
+    ("EXPLAIN CREATE TABLE t AS SELECT 1", "EXPLAIN of a CREATE"), ("VACUUM", "VACUUM"),
+])
+def test_statements_that_do_not_only_read_are_refused_in_one_line(small_store, sql, kind):
+    line = _one_error_line(runner.invoke(app, ["query", str(small_store), sql]))
+    assert f"refused {kind} statement" in line and "--allow-files" in line, line
+
+
+# -- item 20: PIVOT was a "MULTI statement"; UPDATE EXTENSIONS a "29 is not a valid StatementType" ------------
+
+def test_pivot_runs(small_store):
+    result = runner.invoke(app, ["query", str(small_store), "PIVOT annotations ON speed USING count(*)", "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    header = result.stdout.splitlines()[0].split(",")
+    assert "key" in header and len(result.stdout.splitlines()) == 17
+    for sql in ("EXPLAIN PIVOT annotations ON speed USING count(*)",
+                "SELECT count(*) AS n FROM (PIVOT annotations ON speed USING count(*) GROUP BY key)"):
+        assert runner.invoke(app, ["query", str(small_store), sql]).exit_code == 0, sql
+
+
+@pytest.mark.parametrize("allow", [[], ["--allow-files"]])
+def test_update_extensions_gets_a_clear_refusal(small_store, allow):
+    line = _one_error_line(runner.invoke(app, ["query", str(small_store), "UPDATE EXTENSIONS", *allow]))
+    assert "refused UPDATE_EXTENSIONS statement" in line and "StatementType" not in line, line
+
+
+# -- item 6: the working directory's .tmp/ was allowed -----------------------------------------------------
+
+def test_the_working_directorys_tmp_folder_is_not_reachable(small_store, tmp_path, monkeypatch):
+    work = tmp_path / "work"
+    (work / ".tmp").mkdir(parents=True)
+    (work / ".tmp" / "x").write_text("secret")
+    monkeypatch.chdir(work)
+    for sql in ("SELECT content FROM read_text('.tmp/x')", "SELECT * FROM glob('.tmp/*')",
+                "SELECT content FROM read_text('.tmp/x') UNION ALL SELECT 'y'"):
+        result = runner.invoke(app, ["query", str(small_store), sql])
+        assert result.exit_code == 2 and "secret" not in result.output and "x" not in result.stdout, (sql, result.output)
+    with open_store(small_store) as st:
+        con = st.connection()
+        with pytest.raises(Exception):
+            con.execute(f"COPY (SELECT 1 AS a) TO '{work / '.tmp' / 'out.csv'}'")
+        assert con.sql("SELECT current_setting('temp_directory')").fetchall() == [("",)]
+    assert sorted(p.name for p in (work / ".tmp").iterdir()) == ["x"]
+
+
+# -- item 7: --allow-files sent INSTALL requests ---------------------------------------------------------
+
+@pytest.fixture()
+def http_server():
+    """A local HTTP server that counts the requests it gets (stopped after the test)."""
+    hits: list[str] = []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (the stdlib's name)
+            hits.append(self.path)
+            self.send_response(404)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}", hits
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(5)
+
+
+@pytest.mark.parametrize("allow", [[], ["--allow-files"]])
+def test_no_extension_is_installed_or_loaded_in_any_mode(small_store, http_server, allow):
+    url, hits = http_server
+    for sql in (f"INSTALL httpfs FROM '{url}'", f"FORCE INSTALL httpfs FROM '{url}'", "INSTALL httpfs", "LOAD httpfs",
+                "SELECT 1; INSTALL httpfs FROM '" + url + "'"):
+        line = _one_error_line(runner.invoke(app, ["query", str(small_store), sql, *allow]))
+        assert "refused LOAD statement" in line and "extensions never install" in line, line
+    result = runner.invoke(app, ["query", str(small_store), f"SELECT * FROM '{url}/x.parquet'", *allow])
+    assert result.exit_code == 2
+    assert hits == []
+    with open_store(small_store, allow_files=bool(allow)) as st:
+        settings = dict(st.connection().sql(
+            "SELECT name, value FROM duckdb_settings() WHERE name IN ('autoinstall_known_extensions', "
+            "'autoload_known_extensions', 'allow_extension_repositories', 'lock_configuration')").fetchall())
+    assert settings == {"autoinstall_known_extensions": "false", "autoload_known_extensions": "false",
+                        "allow_extension_repositories": "forbidden", "lock_configuration": "true"}
