@@ -26,6 +26,11 @@ subprocess so its resident memory is its own.
    one query and a batch of 64, vs a bare numpy matmul + argmax on the same normalised matrix and
    vs faiss ``IndexFlatIP`` when faiss is installed. Target <= 1.2x the bare time. Approximate
    indexes (IVF; HNSW in quick mode, its build is slow on 2 cores) report recall@1 vs exact.
+6. sql: ``Store.sql`` (the confined connection: shards read through ``store.confine.ShardFiles``,
+   each statement checked by DuckDB's parser) vs the same SQL over the same views on a bare DuckDB
+   connection reading the shards natively (``store.views.create_views`` on plain paths): a count,
+   a GROUP BY, a text filter, one key, and a top-5 by cosine. Target: <= 1.2x the bare time.
+   ``--phase sql --work DIR`` runs it alone on an existing store ``DIR/store``.
 """
 from __future__ import annotations
 
@@ -309,6 +314,36 @@ def phase_nearest(work: Path, n: int, quick: bool) -> dict:
 # -- orchestration --------------------------------------------------------------------------------------
 
 
+SQL_QUERIES = {
+    "count": "SELECT count(*) AS n, avg(strategy_attempts) AS a FROM annotations",
+    "group by speed": "SELECT speed, count(*) AS n FROM annotations GROUP BY speed ORDER BY n DESC",
+    "text LIKE": "SELECT count(*) AS n FROM annotations WHERE strategy_text LIKE '%yield%'",
+    "one key": "SELECT key, strategy_text FROM annotations WHERE key = $k",
+    "top-5 cosine": "SELECT key FROM annotations ORDER BY array_cosine_similarity(strategy_embedding, $v::FLOAT[{dim}]) "
+                    "DESC LIMIT 5",
+}
+
+
+def phase_sql(work: Path, dim: int) -> dict:
+    import duckdb
+
+    from store.views import create_views
+
+    st = open_store(work / "store")
+    bare = duckdb.connect()
+    create_views(bare, [str(s.path) for s in st.shards], [s.file for s in st.shards], dim)
+    key = st.sql("SELECT min(key) AS k FROM annotations")["k"][0].as_py()
+    vec = np.random.default_rng(4).standard_normal(dim).astype(np.float32).tolist()
+    out = {}
+    for name, q in SQL_QUERIES.items():
+        q = q.format(dim=dim)
+        params = {"k": key} if "$k" in q else {"v": vec} if "$v" in q else None
+        ours, base = timed_pair(lambda: st.sql(q, params), lambda: bare.sql(q, params=params).to_arrow_table(), repeat=5)
+        assert st.sql(q, params).to_pylist() == bare.sql(q, params=params).to_arrow_table().to_pylist(), name
+        out[name] = (ours, base)
+    return out
+
+
 def run_phase(name: str, work: Path, args: argparse.Namespace) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--phase", name, "--work", str(work)] + (["--quick"] if args.quick else [])
     res = subprocess.run(cmd, capture_output=True, text=True)
@@ -321,7 +356,13 @@ def verdict(ok: bool) -> str:
     return "PASS" if ok else "MISS"
 
 
-def report(w: dict, o: dict, nb: dict, dim: int, ds: dict) -> None:
+def report_sql(sq: dict) -> list[str]:
+    """Lines of phase 6 (sql), for the table."""
+    return [f"{'sql ' + name + ', ms':<42}{1000 * ours:>16.1f}{1000 * base:>16.1f}{ours / base:>8.2f}x{'<= 1.2x':>14}  "
+            f"{verdict(ours / base <= 1.2)}" for name, (ours, base) in sq.items()]
+
+
+def report(w: dict, o: dict, nb: dict, dim: int, ds: dict, sq: dict) -> None:
     rows = w["rows"]
     lines = []
 
@@ -356,6 +397,7 @@ def report(w: dict, o: dict, nb: dict, dim: int, ds: dict) -> None:
         if f"faiss_{tag}" in nb:
             line(f"  vs faiss IndexFlatIP, {label}, ms", f"{1000 * nb[f'ours_{tag}']:.2f}", f"{1000 * nb[f'faiss_{tag}']:.2f}",
                  f"{nb[f'ours_{tag}'] / nb[f'faiss_{tag}']:.2f}x", "(info)", None)
+    lines += report_sql(sq)
     print(f"{'metric':<42}{'ours':>16}{'baseline':>16}{'ratio':>9}{'target':>14}  result")
     print("\n".join(lines))
     print(f"\nwrite: table {w['table_mb']:,.0f} MB in memory -> shards {w['store_mb']:,.0f} MB + embedding sidecars "
@@ -374,7 +416,7 @@ def report(w: dict, o: dict, nb: dict, dim: int, ds: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="100k rows and 100k features instead of 2M and 1M")
-    ap.add_argument("--phase", choices=["write", "open", "dataset", "nearest"], help=argparse.SUPPRESS)
+    ap.add_argument("--phase", choices=["write", "open", "dataset", "nearest", "sql"], help=argparse.SUPPRESS)
     ap.add_argument("--work", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     rows, dim = (100_000, 384) if args.quick else (2_000_000, 384)
@@ -385,6 +427,8 @@ def main() -> None:
             res = phase_open(args.work, rows, dim, batches=200 if args.quick else 1000)
         elif args.phase == "dataset":
             res = phase_dataset(args.work, rows)
+        elif args.phase == "sql":
+            res = phase_sql(args.work, dim)
         else:
             res = phase_nearest(args.work, 100_000 if args.quick else 1_000_000, args.quick)
         print(json.dumps(res))
@@ -396,7 +440,8 @@ def main() -> None:
         o = run_phase("open", work, args)
         ds = run_phase("dataset", work, args)
         nb = run_phase("nearest", work, args)
-        report(w, o, nb, dim, ds)
+        sq = run_phase("sql", work, args)
+        report(w, o, nb, dim, ds, sq)
 
 
 if __name__ == "__main__":

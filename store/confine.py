@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -95,7 +96,7 @@ class ShardFiles(fsspec.AbstractFileSystem):
         p = self._listed(path)
         if mode != "rb":
             raise PermissionError(f"{path}: a store's shards are read-only to queries (mode {mode!r})")
-        return open(p, "rb", buffering=0)  # a raw file: the fewest Python calls per read
+        return _SharedReadFile(p)
 
     def info(self, path: str, **kwargs: Any) -> dict[str, Any]:
         p = self._listed(path)
@@ -108,6 +109,62 @@ class ShardFiles(fsspec.AbstractFileSystem):
 
     def modified(self, path: str) -> _dt.datetime:
         return _dt.datetime.fromtimestamp(self.info(path)["mtime"], tz=_dt.timezone.utc)
+
+
+class _SharedReadFile:
+    """A read-only file DuckDB's threads share: DuckDB calls ``seek`` then ``read`` on one handle
+    from several threads at once, so each thread keeps its own position and reads with ``pread``
+    (a shared offset gave short reads and wrong bytes under load)."""
+
+    def __init__(self, path: str) -> None:
+        self.name = path
+        self._fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        self._size = os.fstat(self._fd).st_size
+        self._pos = threading.local()
+        self.closed = False
+
+    def _at(self) -> int:
+        return getattr(self._pos, "at", 0)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        self._pos.at = offset if whence == 0 else self._at() + offset if whence == 1 else self._size + offset
+        return self._pos.at
+
+    def tell(self) -> int:
+        return self._at()
+
+    def read(self, n: int = -1) -> bytes:
+        at = self._at()
+        n = self._size - at if n is None or n < 0 else n
+        parts, got = [], 0
+        while got < n:
+            chunk = os.pread(self._fd, n - got, at + got)
+            if not chunk:
+                break
+            parts.append(chunk)
+            got += len(chunk)
+        self._pos.at = at + got
+        return parts[0] if len(parts) == 1 else b"".join(parts)
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            os.close(self._fd)
+
+    def __enter__(self) -> _SharedReadFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def _sql_str(s: str) -> str:

@@ -4,6 +4,8 @@ ever fetched, bad arguments get one line. Real DuckDB, real Parquet, real CLI, a
 from __future__ import annotations
 
 import http.server
+import os
+import random
 import threading
 from pathlib import Path
 
@@ -185,3 +187,34 @@ def test_no_extension_is_installed_or_loaded_in_any_mode(small_store, http_serve
             "'autoload_known_extensions', 'allow_extension_repositories', 'lock_configuration')").fetchall())
     assert settings == {"autoinstall_known_extensions": "false", "autoload_known_extensions": "false",
                         "allow_extension_repositories": "forbidden", "lock_configuration": "true"}
+
+
+def test_shard_files_serve_right_bytes_to_threads_sharing_one_handle(tmp_path):
+    """DuckDB calls seek then read on one handle from several threads: each keeps its own position."""
+    from store.confine import ShardFiles
+
+    data = os.urandom(1 << 20)
+    (tmp_path / "s.parquet").write_bytes(data)
+    fs = ShardFiles([str(tmp_path / "s.parquet")])
+    fh = fs.open(ShardFiles.name_of(str(tmp_path / "s.parquet")), "rb")
+    bad: list[int] = []
+
+    def reader(seed: int) -> None:
+        rng = random.Random(seed)
+        for _ in range(2000):
+            at, n = rng.randrange(len(data)), rng.randrange(1, 9000)
+            fh.seek(at)
+            if fh.read(n) != data[at:at + n]:
+                bad.append(at)
+
+    threads = [threading.Thread(target=reader, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert bad == []
+    for mode in ("wb", "ab", "r+b"):
+        with pytest.raises(PermissionError, match="read-only"):
+            fs.open(ShardFiles.name_of(str(tmp_path / "s.parquet")), mode)
+    with pytest.raises(PermissionError, match="not a shard"):
+        fs.open(f"realadstore://{tmp_path / 'other.parquet'}", "rb")
