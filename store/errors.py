@@ -47,3 +47,16 @@ class MissingKeysError(StoreError, KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0])
+
+
+def require_utf8(text: str, what: str, error: type[StoreError] = StoreError) -> str:
+    """``text`` unchanged, or ``error`` naming the first character that is not UTF-8: a command
+    line argument with an undecodable byte reaches Python as a lone surrogate (``\\udcff`` for
+    byte 0xff), which DuckDB and the encoder cannot take."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        bad = text[exc.start]
+        byte = f"byte 0x{ord(bad) - 0xDC00:02x}" if 0xDC80 <= ord(bad) <= 0xDCFF else f"character {ascii(bad)}"
+        raise error(f"{what} is not valid UTF-8 text ({byte} at character {exc.start + 1}); write it in UTF-8") from None
+    return text

@@ -29,7 +29,7 @@ from store import sidecar
 from store.arrays import fill
 from store.confine import check_statements, confine, connect
 from store.embedfn import StoreEncoder, uses_embed
-from store.errors import AnnotationSetError, MissingKeysError, PredicateError, StoreError
+from store.errors import AnnotationSetError, MissingKeysError, PredicateError, StoreError, require_utf8
 from store.keyindex import KeyIndex
 from store.manifest import MANIFEST_NAME, Manifest, not_a_folder
 from store.references import VIEW as REFERENCE_VIEW
@@ -37,7 +37,7 @@ from store.references import attach_reference
 from store.reviews import VIEW as REVIEW_VIEW
 from store.reviews import attach_reviews
 from store.runs import embedding_origins, served_by
-from store.selection import SET_ID_RE, matching_sets, selected_keys
+from store.selection import SET_ID_RE, enclosed, matching_sets, selected_keys
 from store.shards import Shard, StoreContents, load_contents
 from store.views import create_views
 from store.writer import SET_INFO_COLUMNS
@@ -296,6 +296,7 @@ class Store:
     def sql_reader(self, query: str, params: Sequence[Any] | dict[str, Any] | None = None,
                    batch_size: int = 65536) -> pa.RecordBatchReader:
         """Like :meth:`sql`, streamed in record batches (for exports larger than memory)."""
+        require_utf8(query, "the SQL")
         if uses_embed(query):
             self.encoder.get()  # a missing encoder is one clear error, not a failure inside DuckDB
         try:
@@ -571,7 +572,7 @@ class Store:
         from store.memory import normalise_rows
 
         if (sid, where) not in self._searchable:
-            pred = "strategy_embedding IS NOT NULL" + (f" AND ({where})" if where else "")
+            pred = "strategy_embedding IS NOT NULL" + (f" AND {enclosed(where, 'where')}" if where else "")
             keys = selected_keys(self.connection(), pred, sid, relation=self._predicate_relation())
             arrays = self._arrays(sid)
             rows, _ = arrays.index().find(keys.to_numpy(zero_copy_only=False))
@@ -594,6 +595,7 @@ class Store:
 
         if not isinstance(text, str) or not text.strip():
             raise ValueError(f"search text must be a non-empty string, got {text!r}")
+        require_utf8(text, "the search text")
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive integer, got {k!r}")
         sid = self.resolve_set(annotation_set)

@@ -15,7 +15,7 @@ from typing import Any
 import duckdb
 import pyarrow as pa
 
-from store.errors import PredicateError
+from store.errors import PredicateError, require_utf8
 
 #: A string that names an annotation set by id or id prefix (ids are 16 hex digits).
 SET_ID_RE = re.compile(r"^[0-9a-f]{1,16}$")
@@ -27,16 +27,40 @@ def _columns(con: duckdb.DuckDBPyConnection, relation: str) -> list[str]:
     return [d[0] for d in con.execute(f"SELECT * FROM {relation} LIMIT 0").description]
 
 
-def _check_single(predicate: str, what: str) -> None:
+def enclosed(predicate: str, what: str) -> str:
+    """``predicate`` in parentheses it cannot leave, ready to follow ``WHERE``; or one
+    :class:`PredicateError` when it is not one expression.
+
+    DuckDB's own tokenizer checks that its parentheses balance (strings, quoted names and comments
+    aside), so ``true) OR (true`` cannot close ours and reach the rest of the query; the newlines
+    keep a trailing ``--`` comment from hiding our ``)``; and the whole must parse as one statement.
+    """
     if not isinstance(predicate, str) or not predicate.strip():
         raise PredicateError(f"{what} must be a non-empty SQL predicate string, got {predicate!r}")
-    if ";" in predicate:
-        try:
-            n = len(duckdb.extract_statements(f"SELECT 1 WHERE ({predicate})"))
-        except duckdb.Error:
-            n = 2
-        if n != 1:
-            raise PredicateError(f"{what}={predicate!r} must be one boolean expression, not several statements")
+    require_utf8(predicate, f"{what}={predicate!r}", PredicateError)
+    try:
+        tokens = duckdb.tokenize(predicate)
+    except duckdb.Error as exc:
+        raise PredicateError(f"{what}={predicate!r} is not SQL DuckDB can read: {exc}") from None
+    ends = [o for o, _ in tokens[1:]] + [len(predicate)]
+    depth = 0
+    for (start, kind), end in zip(tokens, ends):
+        if kind.name == "operator":
+            for ch in predicate[start:end]:
+                depth += {"(": 1, ")": -1}.get(ch, 0)
+                if depth < 0:
+                    raise PredicateError(f"{what}={predicate!r} must be one boolean expression: a ')' at "
+                                         f"character {start + 1} closes a parenthesis it did not open")
+    if depth:
+        raise PredicateError(f"{what}={predicate!r} must be one boolean expression: {depth} parenthesis(es) left open")
+    clause = f"(\n{predicate}\n)"
+    try:
+        n = len(duckdb.extract_statements(f"SELECT 1 WHERE {clause}"))
+    except duckdb.Error:
+        n = 1  # a syntax error: running it says so, with the columns it may use
+    if n != 1:
+        raise PredicateError(f"{what}={predicate!r} must be one boolean expression, not several statements")
+    return clause
 
 
 def _fail(exc: Exception, predicate: str, what: str, columns: Sequence[str]) -> PredicateError:
@@ -48,8 +72,9 @@ def _fail(exc: Exception, predicate: str, what: str, columns: Sequence[str]) -> 
 def selected_keys(con: duckdb.DuckDBPyConnection, where: str, annotation_set: str, *,
                   relation: str = "annotations") -> pa.Array:
     """Keys of ``annotation_set`` whose current row in ``relation`` satisfies ``where`` (one query)."""
-    _check_single(where, "where")
-    query = (f"SELECT key FROM {relation} WHERE annotation_set = $set AND ({where})")
+    clause = enclosed(where, "where")
+    # the predicate filters a subquery of the one set: whatever it says, no other set's row can come back
+    query = f"SELECT key FROM (SELECT * FROM {relation} WHERE annotation_set = $set) AS one_set WHERE {clause}"
     try:
         table = con.sql(query, params={"set": annotation_set}).to_arrow_table()
     except duckdb.Error as exc:
@@ -60,14 +85,14 @@ def selected_keys(con: duckdb.DuckDBPyConnection, where: str, annotation_set: st
 def matching_sets(con: duckdb.DuckDBPyConnection, predicate: str, sets: list[dict[str, Any]],
                   columns: Sequence[str]) -> list[str]:
     """Ids of the ``sets`` (dicts with ``id`` and the identity ``columns``) satisfying ``predicate``."""
-    _check_single(predicate, "annotation_set")
+    clause = enclosed(predicate, "annotation_set")
     table = pa.table({"annotation_set": [s["id"] for s in sets],
                       **{c: pa.array([None if s.get(c) is None else str(s.get(c)) for s in sets], pa.string())
                          for c in columns},
                       "rows": pa.array([int(s.get("rows", 0)) for s in sets], pa.int64())})
     con.register(SETS_TABLE, table)
     try:
-        got = con.sql(f"SELECT annotation_set FROM {SETS_TABLE} WHERE ({predicate})").to_arrow_table()
+        got = con.sql(f"SELECT annotation_set FROM {SETS_TABLE} WHERE {clause}").to_arrow_table()
     except duckdb.Error as exc:
         raise _fail(exc, predicate, "annotation_set", table.column_names) from exc
     finally:

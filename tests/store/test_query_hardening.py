@@ -6,6 +6,8 @@ from __future__ import annotations
 import http.server
 import os
 import random
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -218,3 +220,64 @@ def test_shard_files_serve_right_bytes_to_threads_sharing_one_handle(tmp_path):
             fs.open(ShardFiles.name_of(str(tmp_path / "s.parquet")), mode)
     with pytest.raises(PermissionError, match="not a shard"):
         fs.open(f"realadstore://{tmp_path / 'other.parquet'}", "rb")
+
+
+# -- item 16: non-UTF-8 arguments got a TypeError ------------------------------------------------------
+
+@pytest.mark.parametrize("args", [["query", "{store}", b"SELECT \xff"], ["search", "{store}", b"brake \xff"],
+                                  ["search", "{store}", "brake", "--where", b"key = '\xfe'"]])
+def test_non_utf8_arguments_get_one_line(small_store, args):
+    argv = [a.replace("{store}", str(small_store)) if isinstance(a, str) else a for a in args]
+    result = subprocess.run([sys.executable, "-c", "from annotate.cli import main; main()", *argv], capture_output=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT), "HF_HUB_OFFLINE": "1"}, timeout=300)
+    err = result.stderr.decode("utf-8", "replace").strip().splitlines()
+    assert result.returncode == 2 and len(err) == 1 and "Traceback" not in err[0], result.stderr.decode("utf-8", "replace")
+    assert "not valid UTF-8" in err[0] and ("0xff" in err[0] or "0xfe" in err[0]), err
+
+
+# -- item 19: a predicate could leave its parentheses ---------------------------------------------------
+
+@pytest.fixture()
+def two_sets(tmp_path) -> Path:
+    from store_rows import make_table
+
+    from store import StoreWriter
+
+    root = tmp_path / "two"
+    w = StoreWriter(root, embedding_dim=DIM, encoder_id="test/encoder", run_id="r1")
+    w.write(make_table([f"a{i}" for i in range(6)], DIM, model_id="model/A"))
+    w.write(make_table([f"b{i}" for i in range(4)], DIM, model_id="model/B"))
+    return root
+
+
+@pytest.mark.parametrize("where", ["true) OR (true", "true) UNION SELECT key FROM annotations WHERE (true",
+                                   "key = 'a1') OR (key <> ''", "true) --", "(true"])
+def test_a_predicate_cannot_leave_its_parentheses(two_sets, where):
+    from store.dataloader import AnnotationDataset
+    from store.errors import PredicateError
+    from store.selection import selected_keys
+
+    with open_store(two_sets) as st:
+        sid = st.resolve_set("model_id = 'model/A'")
+        with pytest.raises(PredicateError, match="one boolean expression"):
+            selected_keys(st.connection(), where, sid)
+        with pytest.raises(PredicateError, match="one boolean expression"):
+            st.lookup(["a1"], annotation_set=sid, where=where)
+        with pytest.raises(PredicateError, match="one boolean expression"):
+            st.resolve_set("model_id = 'model/A') OR (model_id <> ''")
+    with pytest.raises(PredicateError, match="one boolean expression"):
+        AnnotationDataset(two_sets, ["a1"], annotation_set=sid, where=where, missing="mask")
+    line = _one_error_line(runner.invoke(app, ["search", str(two_sets), "brake", "--annotation-set", sid, "--where", where]))
+    assert "one boolean expression" in line, line
+
+
+def test_a_balanced_predicate_selects_only_rows_of_its_set(two_sets):
+    from store.selection import selected_keys
+
+    with open_store(two_sets) as st:
+        sid = st.resolve_set("model_id = 'model/A'")
+        for where in ("(true) OR (true)", "key LIKE 'b%' OR true", "key IN (SELECT key FROM annotations_all)",
+                      "true -- a trailing comment"):
+            keys = sorted(selected_keys(st.connection(), where, sid).to_pylist())
+            assert keys == [f"a{i}" for i in range(6)], (where, keys)
+        assert st.lookup(["a1", "b1"], annotation_set=sid, where="key <> ')'", missing="mask")["present"].tolist() == [True, False]
