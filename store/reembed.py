@@ -39,9 +39,10 @@ from schemas import annotation_schema, set_identity
 from store.atomic import atomic_write_bytes
 from store.errors import StoreError
 from store.manifest import read_manifest
+from store.outputs import is_store_folder, store_holding
 from store.progress import Progress, format_eta
 from store.reader import Store, open_store, pending
-from store.runs import EMBED_KIND, RUNS_DIR, new_run_id
+from store.runs import EMBED_KIND, RUNS_DIR, embedding_origins, new_run_id
 from store.writer import StoreWriter
 
 #: Rows per shard of the new store (a killed run loses at most this many rows' work).
@@ -139,6 +140,25 @@ def _copy_reference(src: Path, out: Path) -> None:
         add_reference(out, pq.read_table(reference_path(src)))
 
 
+def _refuse_foreign_target(src_root: Path, out_root: Path, out: str | os.PathLike) -> None:
+    """``--out`` must be a new folder outside every store, or a store this command made from this
+    source (to resume it): never a folder inside the source (``SRC/shards/nested``) or another
+    store, nor an unrelated annotation store (its rows would be mixed with ours)."""
+    src, target = src_root.resolve(), Path(os.path.realpath(out_root))
+    if src in target.parents:
+        raise ReembedError(f"--out {out} is inside the source store {src_root}; name a folder outside it")
+    holder = store_holding(target.parent)
+    if holder is not None:
+        raise ReembedError(f"--out {out} is inside the store folder {holder}; name a folder outside any store")
+    if is_store_folder(target):
+        origins = {o.get("store") for o in embedding_origins(target).values()}
+        if origins != {str(src)}:
+            made = (f"`realad embed` made it from {', '.join(sorted(map(str, origins)))}" if origins
+                    else "`realad embed` did not make it")
+            raise ReembedError(f"--out {out} is another store ({made}), not a re-embedding of {src_root}: "
+                               "name a new folder (or the one an earlier `realad embed` of this store wrote, to resume it)")
+
+
 def reembed(source: str | os.PathLike, out: str | os.PathLike, encoder: str = "default", *, device: str = "cpu",
             batch_size: int = 64, annotation_set: str | None = None, rows_per_shard: int = ROWS_PER_SHARD,
             progress: bool = True, run_id: str | None = None, skip_bad: bool = False,
@@ -157,6 +177,7 @@ def reembed(source: str | os.PathLike, out: str | os.PathLike, encoder: str = "d
     if out_root.exists() and src_root.exists() and out_root.resolve() == src_root.resolve():
         raise ReembedError(f"--out {out} is the source store itself; name a new folder")
     src: Store = open_store(src_root, skip_bad=skip_bad)
+    _refuse_foreign_target(src_root, out_root, out)
     try:
         enc_id = text_encoder.id if text_encoder is not None else encoder_id_for(encoder)
     except EncoderError as exc:
