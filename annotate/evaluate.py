@@ -408,7 +408,7 @@ class _Joined:
         try:
             ann = ", ".join(f"CASE WHEN a.command_valid THEN a.{c}::VARCHAR END AS {c}" for c in categories)
             refs = ", ".join(f"r.{c} AS ref_{c}" for c in categories)
-            st.sql(f"CREATE OR REPLACE TEMP TABLE {_ROWS_TABLE} AS SELECT a.annotation_set::VARCHAR AS annotation_set, "
+            st.execute(f"CREATE OR REPLACE TEMP TABLE {_ROWS_TABLE} AS SELECT a.annotation_set::VARCHAR AS annotation_set, "
                    f"a.key, a.source::VARCHAR AS source, r.key IS NOT NULL AS in_ref, {ann}, {refs} "
                    f"FROM annotations AS a LEFT JOIN {_REF_TABLE} AS r ON a.key = r.key "
                    "WHERE list_contains($ids, a.annotation_set)", {"ids": list(ids)})
@@ -417,7 +417,7 @@ class _Joined:
             raise
 
     def close(self) -> None:
-        self.st.sql(f"DROP TABLE IF EXISTS {_ROWS_TABLE}")
+        self.st.execute(f"DROP TABLE IF EXISTS {_ROWS_TABLE}")
         self._con.unregister(_REF_TABLE)
 
     def sources(self) -> set[str]:

@@ -316,6 +316,15 @@ class Store:
 
         return pa.RecordBatchReader.from_batches(reader.schema, batches())
 
+    def execute(self, statement: str, params: Sequence[Any] | dict[str, Any] | None = None) -> None:
+        """Run one statement of realad's own that keeps state in the session (``CREATE TEMP TABLE``,
+        ``DROP``: :mod:`store.stats`, the report, ``realad eval``). Never pass user text here: it
+        skips :func:`store.confine.check_statements` (the connection still opens no file)."""
+        try:
+            self.connection().execute(statement, params)
+        except duckdb.Error as exc:
+            raise self._query_error(exc) from exc
+
     def _query_error(self, exc: Exception) -> StoreError:
         """A DuckDB failure as a StoreError (naming a shard that vanished, e.g. by compaction)."""
         if isinstance(exc, (duckdb.IOException, pa.ArrowException)):

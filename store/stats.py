@@ -9,19 +9,22 @@ from pathlib import Path
 from typing import Any
 
 from schemas import CATEGORIES, OPTIONS
+from store.errors import StoreError
 from store.manifest import SHARD_DIR
 from store.orphans import find_orphans
 from store.reader import Store
 
 
 def store_stats(st: Store, *, top: int = 10) -> dict[str, Any]:
-    """What a store holds, as plain data (the `realad stats` output)."""
+    """What a store holds, as plain data (the `realad stats` output); ``top`` failure reasons per set."""
+    if isinstance(top, bool) or not isinstance(top, int) or top < 0:
+        raise StoreError(f"--top (top=) must be a whole number of failure reasons to list, 0 or more, not {top!r}")
     one = lambda q, p=None: st.sql(q, p).to_pylist()  # noqa: E731
     # the newest-wins window is computed once, not once per statistic
-    st.sql("CREATE OR REPLACE TEMP TABLE stats_rows AS SELECT key, annotation_set, shadowed, strategy_valid, "
+    st.execute("CREATE OR REPLACE TEMP TABLE stats_rows AS SELECT key, annotation_set, shadowed, strategy_valid, "
            "command_valid, error, strategy_error, command_error, strategy_attempts, command_attempts, "
            f"{', '.join(CATEGORIES)} FROM annotations_all")
-    st.sql("CREATE OR REPLACE TEMP VIEW stats_current AS SELECT * FROM stats_rows WHERE NOT shadowed")
+    st.execute("CREATE OR REPLACE TEMP VIEW stats_current AS SELECT * FROM stats_rows WHERE NOT shadowed")
     totals = one("SELECT count(*) AS rows, count(*) FILTER (WHERE shadowed) AS shadowed, "
                  "count(DISTINCT key) AS keys FROM stats_rows")[0]
     sets = []

@@ -134,7 +134,7 @@ LIGHT = "_realad_report_rows"
 
 def _light_rows(st: Store, sets: Sequence[str]) -> None:
     """Materialise :data:`LIGHT` for ``sets`` (later queries scan it, not the window over every shard)."""
-    st.sql(f"CREATE OR REPLACE TEMP TABLE {LIGHT} AS SELECT key, annotation_set, run_id, created_at, error, "
+    st.execute(f"CREATE OR REPLACE TEMP TABLE {LIGHT} AS SELECT key, annotation_set, run_id, created_at, error, "
            "strategy_error, command_error FROM annotations WHERE annotation_set IN (SELECT unnest($sets))",
            {"sets": list(sets)})
 
