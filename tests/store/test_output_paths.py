@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import os
 import threading
-from pathlib import Path
 
 import pytest
+from cli_checks import files_of, one_error_line
 from store_rows import make_table, write_small_store
 from tiny_encoder import tiny_encoder_dir  # noqa: F401 (a fixture)
 from typer.testing import CliRunner
@@ -19,15 +19,6 @@ from store import StoreWriter
 runner = CliRunner()
 
 
-def _files(root: Path) -> dict[Path, bytes]:
-    return {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
-
-
-def _one_error_line(result) -> str:
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in result.output, result.output
-    return lines[0]
 
 
 # -- item 18: realad embed --out an unrelated store, or a folder inside the source ----------------------------
@@ -41,19 +32,19 @@ def test_embed_out_refuses_an_unrelated_store_and_folders_inside_stores(tmp_path
     dim = load_sentence_transformer(tiny_encoder_dir).get_embedding_dimension()
     StoreWriter(other, embedding_dim=dim, encoder_id=enc_id, run_id="annotate-1").write(
         make_table(["o1", "o2"], dim, encoder_id=enc_id))
-    before_src, before_other = _files(src), _files(other)
+    before_src, before_other = files_of(src), files_of(other)
     for out, says in ((other, "is another store"), (src / "shards" / "nested", "inside the source store"),
                       (src / "new", "inside the source store"), (other / "sub", "inside the store folder")):
-        line = _one_error_line(runner.invoke(app, ["embed", str(src), "--encoder", str(tiny_encoder_dir), "--out", str(out),
+        line = one_error_line(runner.invoke(app, ["embed", str(src), "--encoder", str(tiny_encoder_dir), "--out", str(out),
                                                    "--quiet"]))
         assert says in line, (out, line)
-    assert _files(src) == before_src and _files(other) == before_other
+    assert files_of(src) == before_src and files_of(other) == before_other
     assert not (src / "shards" / "nested").exists() and not (other / "sub").exists()
     out = tmp_path / "new"  # a new folder, then the same again (resume), still work
     for _ in range(2):
         ok = runner.invoke(app, ["embed", str(src), "--encoder", str(tiny_encoder_dir), "--out", str(out), "--quiet"])
         assert ok.exit_code == 0, ok.output
-    line = _one_error_line(runner.invoke(app, ["embed", str(other), "--encoder", str(tiny_encoder_dir), "--out", str(out),
+    line = one_error_line(runner.invoke(app, ["embed", str(other), "--encoder", str(tiny_encoder_dir), "--out", str(out),
                                                "--quiet"]))
     assert f"made it from {src.resolve()}" in line, line  # a re-embedding of another source
 

@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 import pytest
+from cli_checks import files_of, one_error_line
 from store_rows import write_small_store
 from typer.testing import CliRunner
 
@@ -28,15 +29,6 @@ def small_store(tmp_path) -> Path:
     return write_small_store(tmp_path / "store", DIM)
 
 
-def _files(root: Path) -> dict[Path, bytes]:
-    return {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
-
-
-def _one_error_line(result) -> str:
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in result.output, result.output
-    return lines[0]
 
 
 def _shard(root: Path) -> Path:
@@ -57,12 +49,12 @@ def _shard(root: Path) -> Path:
 def test_explain_analyze_copy_cannot_rewrite_a_shard(small_store, template):
     shard = _shard(small_store)
     sql = template.format(shard=shard, dotdot=small_store / "shards" / ".." / "shards" / shard.name)
-    before = _files(small_store)
-    line = _one_error_line(runner.invoke(app, ["query", str(small_store), sql]))
+    before = files_of(small_store)
+    line = one_error_line(runner.invoke(app, ["query", str(small_store), sql]))
     assert "refused" in line and "COPY" in line, line
     with open_store(small_store) as st, pytest.raises(StoreError, match="refused"):
         st.sql(sql)
-    assert _files(small_store) == before
+    assert files_of(small_store) == before
     ok = runner.invoke(app, ["query", str(small_store), "SELECT count(*) AS n FROM annotations", "--format", "csv"])
     assert ok.exit_code == 0 and ok.stdout == "n\n16\n", ok.output
 
@@ -70,7 +62,7 @@ def test_explain_analyze_copy_cannot_rewrite_a_shard(small_store, template):
 def test_the_connection_itself_cannot_write_or_list_local_files_whatever_the_text(small_store, tmp_path):
     """The statement check aside, the confined connection opens no local file: the shards are read
     through a read-only file system of ours, and DuckDB's LocalFileSystem is off."""
-    shard, before = _shard(small_store), _files(small_store)
+    shard, before = _shard(small_store), files_of(small_store)
     with open_store(small_store) as st:
         con = st.connection()  # bypasses check_statements on purpose
         for sql in (f"COPY (SELECT 42 AS x) TO '{shard}' (FORMAT csv, USE_TMP_FILE false)",
@@ -81,7 +73,7 @@ def test_the_connection_itself_cannot_write_or_list_local_files_whatever_the_tex
                 con.execute(sql)
             assert "ermission" in str(exc.value) or "read-only" in str(exc.value), (sql, exc.value)
         assert con.sql("SELECT count(*) FROM annotations").fetchall() == [(16,)]
-    assert _files(small_store) == before and not (tmp_path / "x.csv").exists()
+    assert files_of(small_store) == before and not (tmp_path / "x.csv").exists()
 
 
 @pytest.mark.parametrize("sql, rows", [
@@ -105,7 +97,7 @@ def test_reading_statements_run(small_store, sql, rows):
     ("EXPLAIN CREATE TABLE t AS SELECT 1", "EXPLAIN of a CREATE"), ("VACUUM", "VACUUM"),
 ])
 def test_statements_that_do_not_only_read_are_refused_in_one_line(small_store, sql, kind):
-    line = _one_error_line(runner.invoke(app, ["query", str(small_store), sql]))
+    line = one_error_line(runner.invoke(app, ["query", str(small_store), sql]))
     assert f"refused {kind} statement" in line and "--allow-files" in line, line
 
 
@@ -123,7 +115,7 @@ def test_pivot_runs(small_store):
 
 @pytest.mark.parametrize("allow", [[], ["--allow-files"]])
 def test_update_extensions_gets_a_clear_refusal(small_store, allow):
-    line = _one_error_line(runner.invoke(app, ["query", str(small_store), "UPDATE EXTENSIONS", *allow]))
+    line = one_error_line(runner.invoke(app, ["query", str(small_store), "UPDATE EXTENSIONS", *allow]))
     assert "refused UPDATE_EXTENSIONS statement" in line and "StatementType" not in line, line
 
 
@@ -178,7 +170,7 @@ def test_no_extension_is_installed_or_loaded_in_any_mode(small_store, http_serve
     url, hits = http_server
     for sql in (f"INSTALL httpfs FROM '{url}'", f"FORCE INSTALL httpfs FROM '{url}'", "INSTALL httpfs", "LOAD httpfs",
                 "SELECT 1; INSTALL httpfs FROM '" + url + "'"):
-        line = _one_error_line(runner.invoke(app, ["query", str(small_store), sql, *allow]))
+        line = one_error_line(runner.invoke(app, ["query", str(small_store), sql, *allow]))
         assert "refused LOAD statement" in line and "extensions never install" in line, line
     result = runner.invoke(app, ["query", str(small_store), f"SELECT * FROM '{url}/x.parquet'", *allow])
     assert result.exit_code == 2
@@ -267,7 +259,7 @@ def test_a_predicate_cannot_leave_its_parentheses(two_sets, where):
             st.resolve_set("model_id = 'model/A') OR (model_id <> ''")
     with pytest.raises(PredicateError, match="one boolean expression"):
         AnnotationDataset(two_sets, ["a1"], annotation_set=sid, where=where, missing="mask")
-    line = _one_error_line(runner.invoke(app, ["search", str(two_sets), "brake", "--annotation-set", sid, "--where", where]))
+    line = one_error_line(runner.invoke(app, ["search", str(two_sets), "brake", "--annotation-set", sid, "--where", where]))
     assert "one boolean expression" in line, line
 
 
