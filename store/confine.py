@@ -179,6 +179,7 @@ def connect(shard_paths: Sequence[str]) -> tuple[duckdb.DuckDBPyConnection, list
     con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
                                              "autoload_known_extensions": False, "temp_directory": ""})
     con.register_filesystem(ShardFiles(shard_paths))
+    con.execute("SET parquet_metadata_cache = true")  # listed shards never change: read each footer once
     return con, [ShardFiles.name_of(p) for p in shard_paths]
 
 

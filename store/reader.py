@@ -327,7 +327,7 @@ class Store:
 
     def _query_error(self, exc: Exception) -> StoreError:
         """A DuckDB failure as a StoreError (naming a shard that vanished, e.g. by compaction)."""
-        if isinstance(exc, (duckdb.IOException, pa.ArrowException)):
+        if isinstance(exc, (duckdb.Error, pa.ArrowException)):  # a vanished shard: I/O or permission error
             missing = [s.file for s in self.shards if not s.path.exists()]
             if missing:
                 return StoreError(f"{self.root}: shard {missing[0]} vanished since the store was opened "

@@ -273,3 +273,11 @@ def test_a_balanced_predicate_selects_only_rows_of_its_set(two_sets):
             keys = sorted(selected_keys(st.connection(), where, sid).to_pylist())
             assert keys == [f"a{i}" for i in range(6)], (where, keys)
         assert st.lookup(["a1", "b1"], annotation_set=sid, where="key <> ')'", missing="mask")["present"].tolist() == [True, False]
+
+
+def test_a_shard_removed_after_the_store_was_opened_is_named(small_store):
+    with open_store(small_store) as st:
+        assert st.sql("SELECT count(*) AS n FROM annotations")["n"][0].as_py() == 16
+        _shard(small_store).unlink()
+        with pytest.raises(StoreError, match="vanished since the store was opened"):
+            st.sql("SELECT count(*) AS n FROM annotations")
