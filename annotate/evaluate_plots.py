@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from schemas.errors import RealadError
-from store.atomic import atomic_write_with
+from store.outputs import write_output
 
 if TYPE_CHECKING:
     from annotate.evaluate import EvalReport, SetReport
@@ -36,7 +36,7 @@ def _figure(width: float, height: float):
 
 
 def _save(fig, path: Path) -> Path:
-    atomic_write_with(path, lambda fh: fig.savefig(fh, format="png"))
+    write_output(path, lambda fh: fig.savefig(fh, format="png"), "--plots")
     return path
 
 

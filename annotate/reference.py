@@ -501,23 +501,23 @@ def jsonl_lines(table: pa.Table) -> Iterable[str]:
 
 
 def write_reference(table: pa.Table, path: str | os.PathLike) -> Path:
-    """Write ``table`` to ``path`` (``.parquet`` or ``.jsonl``) atomically (temp name, then rename)."""
+    """Write ``table`` to ``path`` (``.parquet`` or ``.jsonl``) by :func:`store.outputs.write_output`:
+    atomically onto a regular or new file, through a FIFO or device, never inside a store."""
     import pyarrow.parquet as pq
+
+    from store.outputs import write_output
 
     path = Path(path)
     kind = _kind(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+
+    def fill(fh) -> None:
         if kind == "parquet":
-            pq.write_table(table, tmp)
+            pq.write_table(table, fh)
         else:
-            with open(tmp, "w", encoding="utf-8") as f:
-                for line in jsonl_lines(table):
-                    f.write(line + "\n")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+            for line in jsonl_lines(table):
+                fh.write((line + "\n").encode("utf-8"))
+
+    write_output(path, fill, "--out")
     return path
 
 

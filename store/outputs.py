@@ -95,15 +95,13 @@ def check_output(out: str | os.PathLike, what: str = "--out", stores: Sequence[s
         return
     try:
         mode = os.stat(out).st_mode
-    except FileNotFoundError:
-        mode = None
+    except (FileNotFoundError, NotADirectoryError):
+        mode = None  # a new path (writing it says why, if its folder cannot be made)
     except OSError as exc:
         raise OutputPathError(f"{what} {out}: cannot be written ({exc.strerror or exc})") from None
     kind = None if mode is None else _kind(mode)
-    if kind in ("a folder", "a block device"):
-        raise OutputPathError(f"{what} {out} is {kind}; name a file" + (" in it" if kind == "a folder" else ""))
-    if kind is not None:
-        return  # a FIFO, a character device or a socket: written through, never inside a store's files
+    if kind in ("a character device", "a FIFO", "a socket"):
+        return  # written through, never replaced: not one of a store's files
     target = Path(os.path.realpath(out))
     for store in stores:
         root = Path(os.path.realpath(store))
@@ -114,6 +112,16 @@ def check_output(out: str | os.PathLike, what: str = "--out", stores: Sequence[s
     if holder is not None:
         raise OutputPathError(f"{what} {out} is inside the store folder {holder} (resolved: {target}); writing "
                               "there could replace a store's own files: choose a path outside any store")
+    if kind is not None:  # a folder or a block device
+        raise OutputPathError(f"{what} {out} is {kind}; name a file" + (" in it" if kind == "a folder" else ""))
+
+
+def check_output_folder(folder: str | os.PathLike, what: str, stores: Sequence[str | os.PathLike] = ()) -> None:
+    """Raise :class:`OutputPathError` where files may not be written into ``folder`` (``--plots``):
+    it is, or is inside, a store folder, or it exists and is not a folder."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise OutputPathError(f"{what} {folder} is not a folder; name a folder for the files")
+    check_output(os.path.join(folder, "plot.png"), what, stores)
 
 
 def write_output(out: str | os.PathLike, fill: Callable[[BinaryIO], None], what: str = "--out",
@@ -128,7 +136,7 @@ def write_output(out: str | os.PathLike, fill: Callable[[BinaryIO], None], what:
         return "<stdout>"
     try:
         mode = os.stat(out).st_mode
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):
         mode = None
     try:
         if mode is not None and (not stat.S_ISREG(mode) or _names_a_descriptor(out)):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,9 +18,9 @@ import pyarrow as pa
 import typer
 
 from annotate.sources import SOURCES
-from store.atomic import atomic_write_with
 from store.errors import StoreError
 from store.jsonout import dumps, to_plain
+from store.outputs import write_output_text
 from store.reader import Store, open_store
 
 # -- options shared by several commands -----------------------------------------------------------
@@ -144,9 +144,10 @@ def csv_value(v: Any) -> Any:
     return dumps(v) if isinstance(v, (list, dict)) else ("" if v is None else v)
 
 
-def emit(text: str, out: str | None) -> None:
-    """``text`` to the file ``out`` (written atomically), or to stdout."""
+def emit(text: str, out: str | None, stores: Sequence[str] = ()) -> None:
+    """``text`` to the file ``out`` (``store.outputs``: never inside a store, ``-`` is stdout,
+    special files written through), or to stdout."""
     if out:
-        atomic_write_with(out, lambda fh: fh.write(text.encode()))
+        write_output_text(out, text, "--out", stores)
     else:
         typer.echo(text, nl=not text.endswith("\n"))

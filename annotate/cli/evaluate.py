@@ -18,20 +18,26 @@ from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, reference_table
 
 def write_disagreements(table: pa.Table, path: str) -> None:
     """The disagreement list as .jsonl, .csv or .parquet (by the file's suffix), written atomically."""
-    from store.atomic import atomic_write_parquet, atomic_write_with
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
 
-    suffix = Path(path).suffix.lower()
+    from store.outputs import write_output, write_output_text
+
+    suffix = disagreements_suffix(path)
     if suffix == ".parquet":
-        atomic_write_parquet(table, path)
+        write_output(path, lambda fh: pq.write_table(table, fh), "--disagreements")
     elif suffix == ".jsonl":
-        text = "".join(json.dumps(r) + "\n" for r in table.to_pylist())
-        atomic_write_with(path, lambda fh: fh.write(text.encode()))
-    elif suffix == ".csv":
-        import pyarrow.csv as pacsv
-
-        atomic_write_with(path, lambda fh: pacsv.write_csv(table, fh))
+        write_output_text(path, "".join(json.dumps(r) + "\n" for r in table.to_pylist()), "--disagreements")
     else:
+        write_output(path, lambda fh: pacsv.write_csv(table, fh), "--disagreements")
+
+
+def disagreements_suffix(path: str) -> str:
+    """The --disagreements file's format by its suffix, or one ValueError naming the ones there are."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".parquet", ".jsonl", ".csv"):
         raise ValueError(f"--disagreements {path}: the file must end in .jsonl, .csv or .parquet")
+    return suffix
 
 
 def _human(store: str, files: list[str], skip_bad: bool, reference: tuple | None, as_json: bool) -> str:
@@ -95,6 +101,7 @@ def register(app: typer.Typer) -> None:
         from annotate.evaluate_plots import PlotsUnavailable, write_plots
         from annotate.sources import SourceError
         from store import StoreError, open_store
+        from store.outputs import check_output, check_output_folder
 
         errors = (EvalError, ref_module.ReferenceError, StoreError, SourceError, PlotsUnavailable, ValueError, OSError)
         try:
@@ -112,6 +119,11 @@ def register(app: typer.Typer) -> None:
                 typer.echo(_human(store, human, skip_bad, given and (reference, reference_root, source, version, split),
                                   as_json))
                 return
+            if disagreements:  # before the work: never inside a store, a known suffix
+                disagreements_suffix(disagreements)
+                check_output(disagreements, "--disagreements", [store])
+            if plots:
+                check_output_folder(plots, "--plots", [store])
             with open_store(store, skip_bad=skip_bad) as st:
                 for item in st.skipped:
                     typer.echo(f"warning: skipped {item}", err=True)

@@ -10,6 +10,7 @@ from pathlib import Path
 import typer
 
 from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, options_from_flags
+from store.outputs import OutputPathError, check_output
 
 #: Problems printed on stderr; the output's header / metadata lists them all.
 SHOWN_PROBLEMS = 10
@@ -51,7 +52,7 @@ def register(app: typer.Typer) -> None:
             if out is not None:
                 _check_out(Path(out), ref)
             table = ref.compute_reference(root, source, rules, **options_from_flags(version, split, False))
-        except (SourceError, ref.ReferenceError) as exc:
+        except (SourceError, ref.ReferenceError, OutputPathError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
         info = ref.reference_info(table)
@@ -71,8 +72,8 @@ def register(app: typer.Typer) -> None:
         else:
             try:
                 ref.write_reference(table, out)
-            except OSError as exc:
-                typer.echo(f"error: cannot write {out}: {exc.strerror or exc}", err=True)
+            except OutputPathError as exc:
+                typer.echo(f"error: {exc}", err=True)
                 raise typer.Exit(2)
             typer.echo(f"{table.num_rows} frames -> {out}", err=True)
         for cat, c in ref.summary_counts(table).items():
@@ -88,6 +89,7 @@ def _check_out(path: Path, ref) -> None:
     ref._kind(path)
     if path.is_dir():
         raise ref.ReferenceError(f"--out {path} is a folder; give a file name ending in .parquet or .jsonl")
+    check_output(path, "--out")  # never inside a store folder
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise ref.ReferenceError(f"--out {path}: folder {parent} does not exist")

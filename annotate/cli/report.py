@@ -9,6 +9,7 @@ import typer
 
 from annotate.cli.common import SKIP_BAD, SPLIT_OPTION, VERSION_OPTION, cli_errors, open_for_command, reference_table
 from annotate.report import DEFAULT_PAIRS, DEFAULT_SAMPLE, write_report
+from store.outputs import STDOUT, check_output
 
 
 def register(app: typer.Typer) -> None:
@@ -41,6 +42,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """One self-contained HTML page: figures, command charts, failures and a filterable gallery per set."""
         with cli_errors():
+            check_output(out, "--out", [store])  # before the work: never inside a store, not a folder
             ref_table, ref_info = None, None
             if reference is not None or reference_root is not None:
                 ref_table, ref_info = reference_table(reference, reference_root, source, version, split)
@@ -53,4 +55,5 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"note: {note}", err=True)
             typer.echo(f"wrote {result.path} ({result.bytes / 1e6:.2f} MB: {result.frames} gallery frames, "
                        + (f"{result.review} frames to review, " if review else "")
-                       + f"{result.images} images, {result.missing_images} unavailable) in {result.seconds:.1f} s")
+                       + f"{result.images} images, {result.missing_images} unavailable) in {result.seconds:.1f} s",
+                       err=out == STDOUT)  # with --out -, the page alone is on stdout

@@ -6,7 +6,6 @@ store errors into one ``error: ...`` line on stderr and exit code 2, never a tra
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
@@ -15,24 +14,14 @@ import typer
 
 from annotate.cli.common import SKIP_BAD, cli_errors, emit, format_csv, format_table, open_for_command, plain
 from schemas import CATEGORIES, annotation_schema
-from store.atomic import atomic_write_with
 from store.compaction import compact
-from store.errors import StoreError
 from store.jsonout import dumps, plain_rows
+from store.outputs import check_output, write_output
 from store.reader import Store
 from store.runs import origin_text, served_text
 from store.stats import store_stats
 from store.verify import verify
 from store.writer import parquet_options
-
-
-def refuse_inside_store(out: str, store: str) -> None:
-    """Refuse an output file inside the store folder (symlinks resolved): writing there could
-    replace the store's own files (``--out STORE/manifest.json`` did)."""
-    root, target = Path(store).resolve(), Path(out).resolve()
-    if target == root or root in target.parents:
-        raise StoreError(f"--out {out} is inside the store folder {store} (resolved: {target}); writing there could "
-                         "replace the store's own files: choose a path outside it")
 
 
 def register(app: typer.Typer) -> None:
@@ -57,7 +46,7 @@ def register(app: typer.Typer) -> None:
             if fmt not in ("table", "csv", "json"):
                 raise ValueError(f"--format must be table, csv or json, not {fmt!r}")
             if out:
-                refuse_inside_store(out, store)
+                check_output(out, "--out", [store])
             result = open_for_command(store, skip_bad, encoder=encoder, allow_files=allow_files).sql(sql)
             if fmt == "json":
                 text = dumps(plain_rows(result), indent=1) + "\n"
@@ -65,7 +54,7 @@ def register(app: typer.Typer) -> None:
                 text = format_csv(result)
             else:
                 text = format_table(result) + "\n"
-            emit(text, out)
+            emit(text, out, [store])
 
     @app.command("show")
     def show_cmd(
@@ -107,7 +96,7 @@ def register(app: typer.Typer) -> None:
         with cli_errors():
             if fmt not in ("jsonl", "parquet"):
                 raise ValueError(f"--format must be jsonl or parquet, not {fmt!r}")
-            refuse_inside_store(out, store)
+            check_output(out, "--out", [store])
             st = open_for_command(store, skip_bad)
             where, params = "", None
             if annotation_set is not None:
@@ -175,7 +164,7 @@ def export_rows(reader: pa.RecordBatchReader, out: str, fmt: str, st: Store) -> 
                 writer.write_batch(batch.select(schema.names).cast(schema), row_group_size=row_group_size)
                 count += batch.num_rows
 
-    atomic_write_with(out, fill)
+    write_output(out, fill, "--out", [str(st.root)])
     return count
 
 

@@ -396,13 +396,13 @@ def _stored_verdicts(st: Store, set_id: str, keys: list[str]) -> dict[str, dict[
 def write_report(st: Store, out: str | os.PathLike, **options: Any) -> ReportResult:
     """Collect, render and atomically write the page to ``out`` (options as :func:`collect_report`)."""
     from annotate.report.html import render
-    from store.atomic import atomic_write_with
+    from store.outputs import write_output
 
     t0 = time.perf_counter()
     data = collect_report(st, **options)
     page = render(data)
     text = page.html.encode()
-    atomic_write_with(out, lambda fh: fh.write(text))
+    write_output(out, lambda fh: fh.write(text), "--out", [str(st.root)])
     return ReportResult(Path(out), len(text), sum(len(s.gallery) for s in data.sets), page.images,
                         page.missing_images, time.perf_counter() - t0, data.notes + page.notes,
                         len(data.review.rows) if data.review is not None else 0)

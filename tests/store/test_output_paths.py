@@ -13,8 +13,8 @@ from tiny_encoder import tiny_encoder_dir  # noqa: F401 (a fixture)
 from typer.testing import CliRunner
 
 from annotate.cli import app
-from annotate.encoder import encoder_id_for
 from store import StoreWriter
+from store.encoder import encoder_id_for
 
 runner = CliRunner()
 
