@@ -99,7 +99,7 @@ def draw_sample(st: Store, n: int, *, seed: int = 0, sets: Sequence[str] | None 
         con.register(_REF, check_reference(reference))
     try:
         join = f"LEFT JOIN {_REF} r ON a.key = r.key" if reference is not None else ""
-        st.sql(f"CREATE OR REPLACE TEMP TABLE {_ROWS} AS SELECT a.annotation_set::VARCHAR AS s, a.key, "
+        st.execute(f"CREATE OR REPLACE TEMP TABLE {_ROWS} AS SELECT a.annotation_set::VARCHAR AS s, a.key, "
                f"{_stratum_sql(reference is not None)} AS stratum FROM annotations a {join} "
                "WHERE a.command_valid AND a.annotation_set IN (SELECT unnest($sets))", {"sets": chosen})
     finally:
@@ -125,7 +125,7 @@ def draw_sample(st: Store, n: int, *, seed: int = 0, sets: Sequence[str] | None 
         finally:
             con.unregister("_realad_review_quota")
     finally:
-        st.sql(f"DROP TABLE IF EXISTS {_ROWS}")
+        st.execute(f"DROP TABLE IF EXISTS {_ROWS}")
     cards = [Card(r["s"], r["key"], r["stratum"]) for r in drawn]
     strata = {sid: {x: {"frames": counts.get((sid, x), 0), "drawn": quota.get((sid, x), 0)} for x in STRATA
                     if counts.get((sid, x), 0)} for sid in chosen}
