@@ -27,9 +27,9 @@ import pyarrow.parquet as pq
 from schemas import CATEGORIES, ONEHOT_SIZE, PROB_SIZE
 from store import sidecar
 from store.arrays import fill
-from store.confine import check_statements, confine
+from store.confine import check_statements, confine, connect
 from store.embedfn import StoreEncoder, uses_embed
-from store.errors import AnnotationSetError, MissingKeysError, PredicateError, StoreError
+from store.errors import AnnotationSetError, MissingKeysError, PredicateError, StoreError, require_utf8
 from store.keyindex import KeyIndex
 from store.manifest import MANIFEST_NAME, Manifest, not_a_folder
 from store.references import VIEW as REFERENCE_VIEW
@@ -37,7 +37,7 @@ from store.references import attach_reference
 from store.reviews import VIEW as REVIEW_VIEW
 from store.reviews import attach_reviews
 from store.runs import embedding_origins, served_by
-from store.selection import SET_ID_RE, matching_sets, selected_keys
+from store.selection import SET_ID_RE, enclosed, matching_sets, selected_keys
 from store.shards import Shard, StoreContents, load_contents
 from store.views import create_views
 from store.writer import SET_INFO_COLUMNS
@@ -274,13 +274,13 @@ class Store:
         if self._con is None or self._con_pid != os.getpid():
             if self._con is not None:
                 _INHERITED.append(self._con)  # the parent's: closing it here could hang
-            con = duckdb.connect(":memory:")
-            create_views(con, [str(s.path) for s in self.shards], [s.file for s in self.shards], self.embedding_dim)
+            con, names = connect([str(s.path) for s in self.shards])  # shards read-only, through store.confine
+            create_views(con, names, [s.file for s in self.shards], self.embedding_dim)
             self.encoder.register(con)  # embed(text): loads the encoder only when a query calls it
             self._ref_columns = attach_reference(con, self.root)  # view annotations_ref, if any
             base = REFERENCE_VIEW if self._ref_columns is not None else "annotations"
             self._review_columns = attach_reviews(con, self.root, base)  # view annotations_reviewed, if any
-            confine(con, [str(s.path) for s in self.shards], allow_files=self.allow_files)
+            confine(con, names, allow_files=self.allow_files)
             self._con, self._con_pid = con, os.getpid()
         return self._con
 
@@ -296,6 +296,7 @@ class Store:
     def sql_reader(self, query: str, params: Sequence[Any] | dict[str, Any] | None = None,
                    batch_size: int = 65536) -> pa.RecordBatchReader:
         """Like :meth:`sql`, streamed in record batches (for exports larger than memory)."""
+        require_utf8(query, "the SQL")
         if uses_embed(query):
             self.encoder.get()  # a missing encoder is one clear error, not a failure inside DuckDB
         try:
@@ -315,9 +316,18 @@ class Store:
 
         return pa.RecordBatchReader.from_batches(reader.schema, batches())
 
+    def execute(self, statement: str, params: Sequence[Any] | dict[str, Any] | None = None) -> None:
+        """Run one statement of realad's own that keeps state in the session (``CREATE TEMP TABLE``,
+        ``DROP``: :mod:`store.stats`, the report, ``realad eval``). Never pass user text here: it
+        skips :func:`store.confine.check_statements` (the connection still opens no file)."""
+        try:
+            self.connection().execute(statement, params)
+        except duckdb.Error as exc:
+            raise self._query_error(exc) from exc
+
     def _query_error(self, exc: Exception) -> StoreError:
         """A DuckDB failure as a StoreError (naming a shard that vanished, e.g. by compaction)."""
-        if isinstance(exc, (duckdb.IOException, pa.ArrowException)):
+        if isinstance(exc, (duckdb.Error, pa.ArrowException)):  # a vanished shard: I/O or permission error
             missing = [s.file for s in self.shards if not s.path.exists()]
             if missing:
                 return StoreError(f"{self.root}: shard {missing[0]} vanished since the store was opened "
@@ -571,7 +581,7 @@ class Store:
         from store.memory import normalise_rows
 
         if (sid, where) not in self._searchable:
-            pred = "strategy_embedding IS NOT NULL" + (f" AND ({where})" if where else "")
+            pred = "strategy_embedding IS NOT NULL" + (f" AND {enclosed(where, 'where')}" if where else "")
             keys = selected_keys(self.connection(), pred, sid, relation=self._predicate_relation())
             arrays = self._arrays(sid)
             rows, _ = arrays.index().find(keys.to_numpy(zero_copy_only=False))
@@ -594,6 +604,7 @@ class Store:
 
         if not isinstance(text, str) or not text.strip():
             raise ValueError(f"search text must be a non-empty string, got {text!r}")
+        require_utf8(text, "the search text")
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive integer, got {k!r}")
         sid = self.resolve_set(annotation_set)
