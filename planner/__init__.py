@@ -2,6 +2,8 @@
 
 ``planner.ReALADHead`` is the public entry point (``planner.ReALADConfig`` its settings); the modules are in
 ``planner.sri``, ``planner.tri`` and ``planner.htd``, the losses in ``planner.losses``. See docs/planner.md.
+``planner.transforms.LoadRealADAnnotations`` is the mmdet3d pipeline step that adds a frame's stored annotations to
+VAD's and Bench2DriveZoo's ``results`` dicts (imported on its own, e.g. by a config's ``custom_imports``).
 Imports torch and the lower layers (``schemas``, ``store``), never ``annotate``.
 """
 from planner.errors import PlannerError
