@@ -23,6 +23,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+from annotate.config import AnnotateConfig, AnnotateError
+from store.runs import EMBED_KIND, read_run_record
+
 #: Option dicts of AnnotateConfig whose keys an override may name as ``"<dict>.<key>"``.
 OPTION_DICTS = ("source_options", "backend_options", "executor_options")
 #: Fields a replay does not take from the record.
@@ -31,28 +34,19 @@ NOT_REPLAYED = ("run_id", "progress")
 RENAMED = {"shard": "part"}
 
 
-def _error(msg: str):
-    from annotate.engine import AnnotateError
-
-    return AnnotateError(msg)
-
-
 def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
     """(run id, AnnotateConfig keyword arguments) of the run record at ``path``, or AnnotateError."""
-    from annotate.engine import AnnotateConfig
-    from store.runs import EMBED_KIND, read_run_record
-
     p = Path(path)
     try:
         record = read_run_record(p)
     except FileNotFoundError:
-        raise _error(f"--from-run {p}: no such run record (they are STORE/runs/<run_id>.json)") from None
+        raise AnnotateError(f"--from-run {p}: no such run record (they are STORE/runs/<run_id>.json)") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise _error(f"--from-run {p}: not a readable run record ({type(exc).__name__}: {exc})") from None
+        raise AnnotateError(f"--from-run {p}: not a readable run record ({type(exc).__name__}: {exc})") from None
     if record.kind == EMBED_KIND:
-        raise _error(f"--from-run {p}: a `realad embed` run, not an annotate run")
+        raise AnnotateError(f"--from-run {p}: a `realad embed` run, not an annotate run")
     if not isinstance(record.config, dict) or not record.config:
-        raise _error(f"--from-run {p}: not a run record of realad annotate (no \"config\" object)")
+        raise AnnotateError(f"--from-run {p}: not a run record of realad annotate (no \"config\" object)")
     config = dict(record.config)
     for old, new in RENAMED.items():
         if old in config:
@@ -61,7 +55,7 @@ def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
     known = {f.name for f in dataclasses.fields(AnnotateConfig)}
     unknown = sorted(set(config) - known)
     if unknown:
-        raise _error(f"--from-run {p}: unknown config field(s) {', '.join(unknown)} "
+        raise AnnotateError(f"--from-run {p}: unknown config field(s) {', '.join(unknown)} "
                      "(written by another version of realad-annotate?)")
     for name in NOT_REPLAYED:
         config.pop(name, None)
@@ -78,8 +72,6 @@ def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
 def apply_overrides(config: dict[str, Any], overrides: dict[str, Any]) -> list[str]:
     """Set each ``"field"`` or ``"<option dict>.<key>"`` of ``overrides`` in ``config`` (a None
     option value removes the key); returns the overridden names, sorted."""
-    from annotate.engine import AnnotateConfig
-
     known = {f.name for f in dataclasses.fields(AnnotateConfig)}
     for name, value in overrides.items():
         head, _, key = name.partition(".")
@@ -92,7 +84,7 @@ def apply_overrides(config: dict[str, Any], overrides: dict[str, Any]) -> list[s
         elif not key and head in known:
             config[head] = value
         else:
-            raise _error(f"cannot override {name!r}: not a field of AnnotateConfig or a key of {', '.join(OPTION_DICTS)}")
+            raise AnnotateError(f"cannot override {name!r}: not a field of AnnotateConfig or a key of {', '.join(OPTION_DICTS)}")
     return sorted(overrides)
 
 
@@ -100,8 +92,6 @@ def replay_config(path: str | os.PathLike, overrides: dict[str, Any] | None = No
     """The :class:`annotate.engine.AnnotateConfig` of the run recorded at ``path`` with
     ``overrides`` applied (see :func:`apply_overrides`), and the provenance the new run's record
     carries: ``{"replayed_from": run_id, "overrides": [...]}``. Checked as any config is."""
-    from annotate.engine import AnnotateConfig
-
     run_id, config = read_run_config(path)
     names = apply_overrides(config, dict(overrides or {}))
     cfg = AnnotateConfig(**config, progress=progress)

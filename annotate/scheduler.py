@@ -1,7 +1,7 @@
 """The engine's scheduler: frames in, finished and embedded rows out, the backend kept busy.
 
 :func:`annotate_frames` is the per-frame work of a run, apart from where it runs: it takes any
-iterable of frames and a loaded :class:`WorkContext` (config, prompts, backend, encoder, set
+iterable of frames and a loaded :class:`annotate.context.WorkContext` (config, prompts, backend, encoder, set
 identity) and yields one finished row per frame, embedded, ready for a
 :class:`store.writer.StoreWriter`. ``run_annotate`` is select frames -> this -> writer; a cluster
 executor calls it the same way on its part of the frames.
@@ -13,7 +13,7 @@ greedy or seeded). The backend has ``lanes`` calls in flight at most, each of up
 requests (:meth:`annotate.backends.Backend.submit`): an in-process model is one lane of
 ``--batch-size``, a served one ``--concurrency`` lanes of one request. When a call answers, each
 answer is judged at once (:mod:`annotate.parse`); an invalid one queues the task's next attempt
-(seeded, :func:`annotate.engine.derive_seed`), so a regeneration or a slow request delays only its
+(seeded, :func:`annotate.context.derive_seed`), so a regeneration or a slow request delays only its
 own frame. New frames enter as others finish, at most ``window`` frames at a time (2 x lanes x
 batch), so memory stays bounded whatever the dataset's size; their images are decoded (and
 prepared by the backend, e.g. JPEG-encoded once) in threads ahead of use
@@ -43,31 +43,14 @@ from typing import Any
 
 import schemas
 from annotate import parse
-from annotate.engine import AnnotateConfig, AnnotateError, Prompts, derive_seed
+from annotate.backends import BackendUnavailable, GenRequest
+from annotate.config import AnnotateError
+from annotate.context import WorkContext, derive_seed
 from annotate.images import LoadedImage, prefetch
 
 KINDS = ("strategy", "command")
 #: Seconds a finished row waits for companions before it is embedded anyway.
 EMBED_WAIT_S = 0.5
-
-
-@dataclass
-class WorkContext:
-    """Everything the per-frame work needs, loaded once per process (or per cluster worker).
-
-    ``base`` is the set identity columns plus ``run_id``, put in every row.
-    """
-
-    cfg: AnnotateConfig
-    prompts: Prompts
-    backend: Any  # annotate.backends.Backend
-    encoder: Any  # store.encoder.TextEncoder (id, dim, encode)
-    base: dict[str, str]
-
-    @property
-    def window(self) -> int:
-        """Frames in progress at most (images decoded, requests queued or in flight)."""
-        return max(2, 2 * self.backend.lanes * self.backend.max_batch)
 
 
 @dataclass
@@ -168,8 +151,6 @@ class _Scheduler:
     # -- requests -------------------------------------------------------------------------------
 
     def _queue(self, fr: _Frame, task: _Task) -> None:
-        from annotate.backends import GenRequest
-
         attempt = len(task.raw) + 1
         prompt, _, constrained = self.spec[task.kind]
         seed = None if attempt == 1 else derive_seed(self.ctx.cfg.seed, fr.frame.key, prompt.sha256, attempt)
@@ -198,8 +179,6 @@ class _Scheduler:
                 raise AnnotateError(f"backend returned {len(outs)} answers for {len(items)} requests")
         except Exception as exc:  # noqa: BLE001 - the lane itself failed: every request of it did
             outs = [exc] * len(items)
-        from annotate.backends import BackendUnavailable
-
         for (fr, task, attempt, seed, _req), out in zip(items, outs):
             if isinstance(out, BackendUnavailable):
                 self.fatal = self.fatal or out
@@ -354,4 +333,4 @@ def embed_rows(rows: list[dict], encoder) -> None:
         rows[i]["strategy_embedding"] = emb[j]
 
 
-__all__ = ["WorkContext", "annotate_frames", "embed_rows", "frame_row"]
+__all__ = ["annotate_frames", "embed_rows", "frame_row"]

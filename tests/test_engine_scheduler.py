@@ -21,6 +21,7 @@ from PIL import Image
 from serving import FaultProxy, RecordingServer, prompt_of
 
 import store
+from annotate.context import WorkContext
 from annotate.engine import (
     AnnotateConfig,
     BackendStopped,
@@ -30,7 +31,7 @@ from annotate.engine import (
     run_annotate,
     set_identity_for,
 )
-from annotate.scheduler import WorkContext, annotate_frames
+from annotate.scheduler import annotate_frames
 from annotate.sources import open_source
 from prompts import load_prompt
 from store.encoder import load_encoder

@@ -303,7 +303,7 @@ def test_worker_backend_counters_are_summed_as_deltas():
                                            ({"frames_per_task": 0}, "--frames-per-task must be >= 1")])
 def test_ray_options_out_of_range_are_refused_naming_the_flag(options, says):
     from annotate.engine import AnnotateError
-    from annotate.executors.ray import RayOptions
+    from annotate.config import RayOptions
 
     with pytest.raises(AnnotateError, match=says):
         RayOptions(**options)

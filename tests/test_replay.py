@@ -26,7 +26,7 @@ from annotate.cli.annotate import ANNOTATE_FIELDS
 from annotate.cli.fields import field_default, field_docs, undocumented
 from annotate.demo.tiny import build_tiny_vlm
 from annotate.engine import AnnotateConfig, AnnotateError
-from annotate.executors.ray import RayOptions
+from annotate.config import RayOptions
 from annotate.replay import read_run_config, replay_config
 
 REPO = Path(__file__).resolve().parents[1]

@@ -10,8 +10,7 @@ from annotate.backends import BackendOptions
 from annotate.backends.openai import ServedOptions
 from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION
 from annotate.cli.fields import field_help, option
-from annotate.engine import AnnotateConfig, AnnotateError
-from annotate.executors.ray import RayOptions
+from annotate.config import AnnotateConfig, AnnotateError, RayOptions, parse_part
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -58,8 +57,6 @@ def _given(ctx: typer.Context, name: str) -> bool:
 
 def _field_values(params: dict) -> dict:
     """Config field ("<dict>.<key>" for option dicts) -> the value its flag gives."""
-    from annotate.engine import parse_part
-
     values = {field: params[name] for name, field in ANNOTATE_FIELDS.items()}
     values["part"] = parse_part(params["part"]) if params["part"] else None
     values["prompt_dirs"] = tuple(params["prompt_dir"] or ())

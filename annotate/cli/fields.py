@@ -1,7 +1,7 @@
 """CLI options built from the config dataclasses, so each default and help text is written once.
 
-A config dataclass (:class:`annotate.engine.AnnotateConfig`, :class:`annotate.backends.BackendOptions`,
-:class:`annotate.backends.openai.ServedOptions`, :class:`annotate.executors.ray.RayOptions`) documents
+A config dataclass (:class:`annotate.config.AnnotateConfig`, :class:`annotate.backends.BackendOptions`,
+:class:`annotate.backends.openai.ServedOptions`, :class:`annotate.config.RayOptions`) documents
 every field in the Google-style ``Attributes:`` block of its docstring. :func:`option` makes the
 typer option of a field from it: the field's default is the option's default and the field's
 entry is its help text. The checks live in the dataclass's ``__post_init__``, so the Python API,

@@ -18,66 +18,20 @@ The engine drives an executor in three steps:
 """
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
-from typing import Any
-
-EXECUTORS = ("local", "ray")
-
-
-class Execution:
-    """A started run's source of finished rows (see the module docstring)."""
-
-    #: The backend's resolved settings, for the run record.
-    settings: dict[str, Any]
-
-    def rows(self, frames: Iterable) -> Iterator[dict]:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def stats(self) -> dict[str, Any]:
-        """Backend counters so far (a served backend: requests per server), for the summary and record."""
-        return {}
-
-    def record(self) -> dict[str, Any]:
-        """Extra fields of the run record (the ray executor: its cluster and workers)."""
-        return {}
-
-    def close(self) -> None:
-        """Release what :meth:`Executor.start` took (backend lanes, the cluster's workers)."""
-
-
-class Executor:
-    """Where the work runs; subclasses: :class:`annotate.executors.local.LocalExecutor`,
-    :class:`annotate.executors.ray.RayExecutor`."""
-
-    name = ""
-
-    def prepare(self, cfg) -> None:
-        """Called once the run has work, before the encoder and the backend load."""
-
-    def encoder_device(self, cfg) -> str:
-        """Where the driver's text encoder runs."""
-        from annotate.engine import _encoder_device
-
-        return _encoder_device(cfg)
-
-    def start(self, cfg, prompts, base: dict[str, str], *, backend=None, encoder) -> Execution:  # pragma: no cover
-        raise NotImplementedError
+from annotate.config import EXECUTORS, AnnotateError
+from annotate.executors.base import Execution, Executor
+from annotate.executors.local import LocalExecutor
+from annotate.executors.ray import RayExecutor
 
 
 def get_executor(cfg) -> Executor:
     """The executor ``cfg.executor`` names, its options checked (AnnotateError in one line)."""
-    from annotate.engine import AnnotateError
-
     if cfg.executor == "local":
-        from annotate.executors.local import LocalExecutor
-
         if cfg.executor_options:
             raise AnnotateError(f"{', '.join('--' + k.replace('_', '-') for k in sorted(cfg.executor_options))} "
                                 f"are for --executor ray")
         return LocalExecutor()
     if cfg.executor == "ray":
-        from annotate.executors.ray import RayExecutor
-
         return RayExecutor(**cfg.executor_options)
     raise AnnotateError(f"--executor must be one of {', '.join(EXECUTORS)}, got {cfg.executor!r}")
 

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 
-from annotate.executors import Execution, Executor
+from annotate.context import WorkContext, open_backend
+from annotate.executors.base import Execution, Executor
+from annotate.scheduler import annotate_frames
 
 
 class LocalExecution(Execution):
@@ -15,8 +17,6 @@ class LocalExecution(Execution):
         return self.ctx.backend.settings
 
     def rows(self, frames: Iterable) -> Iterator[dict]:
-        from annotate.scheduler import annotate_frames
-
         return annotate_frames(frames, self.ctx)
 
     def stats(self) -> dict:
@@ -32,9 +32,6 @@ class LocalExecutor(Executor):
     name = "local"
 
     def start(self, cfg, prompts, base, *, backend=None, encoder) -> LocalExecution:
-        from annotate.engine import open_backend
-        from annotate.scheduler import WorkContext
-
         if backend is None:
             backend = open_backend(cfg)
         return LocalExecution(WorkContext(cfg=cfg, prompts=prompts, backend=backend, encoder=encoder, base=base))

@@ -36,7 +36,23 @@ import warnings
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-from annotate.executors import Execution, Executor
+import pyarrow as pa
+
+import schemas
+from annotate.backends import BackendUnavailable
+from annotate.config import AnnotateError, RayOptions
+from annotate.context import (
+    Prompts,
+    WorkContext,
+    backend_class_of,
+    encoder_device,
+    open_backend,
+    set_identity_for,
+)
+from annotate.executors.base import Execution, Executor
+from annotate.scheduler import annotate_frames, frame_row
+from annotate.sources.base import Frame
+from store.encoder import load_encoder
 
 #: How the extra is installed (printed when Ray is missing).
 INSTALL = 'pip install "realad-annotate[ray]"  (from a checkout: pip install -e ".[ray]")'
@@ -48,55 +64,14 @@ ALONE_RETRIES = 1
 ROWS, INFO = "rows", "info"
 
 
-def _error(msg: str):
-    from annotate.engine import AnnotateError
-
-    return AnnotateError(msg)
-
-
 def import_ray():
     """The ``ray`` module with Ray Data, or an AnnotateError naming the install command."""
     try:
         import ray
         import ray.data
     except ImportError as exc:
-        raise _error(f"--executor ray needs Ray Data ({exc.name or 'ray'} is not installed): {INSTALL}") from None
+        raise AnnotateError(f"--executor ray needs Ray Data ({exc.name or 'ray'} is not installed): {INSTALL}") from None
     return ray
-
-
-@dataclasses.dataclass(frozen=True)
-class RayOptions:
-    """The options of ``--executor ray`` (``AnnotateConfig.executor_options``; CLI flags of the same
-    names, ``address`` being ``--ray-address``). ``None`` picks the default once the cluster is
-    known (:meth:`RayExecutor.prepare`).
-
-    Attributes:
-        address: HOST:PORT of the Ray head, or ray://HOST:10001 (default: RAY_ADDRESS, a cluster
-            `ray start` began on this machine, else a new local Ray).
-        workers: Worker actors, each loading the model once (default: the cluster's GPUs /
-            --gpus-per-worker, else 1).
-        gpus_per_worker: GPUs per worker, fractions allowed (0.5: two small models per GPU; default 1
-            for in-process models on a GPU cluster, else 0).
-        cpus_per_worker: CPUs per worker (fractions allowed).
-        frames_per_task: Frames per Ray task, redone whole if its worker dies (default 4 x
-            --batch-size, or 2 x each worker's share of --concurrency).
-    """
-
-    address: str | None = None
-    workers: int | None = None
-    gpus_per_worker: float | None = None
-    cpus_per_worker: float = 1.0
-    frames_per_task: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.workers is not None and self.workers < 1:
-            raise _error(f"--workers must be >= 1, got {self.workers}")
-        if self.gpus_per_worker is not None and not self.gpus_per_worker >= 0:
-            raise _error(f"--gpus-per-worker must be >= 0, got {self.gpus_per_worker}")
-        if not self.cpus_per_worker > 0:
-            raise _error(f"--cpus-per-worker must be > 0, got {self.cpus_per_worker}")
-        if self.frames_per_task is not None and self.frames_per_task < 1:
-            raise _error(f"--frames-per-task must be >= 1, got {self.frames_per_task}")
 
 
 class RayExecutor(Executor):
@@ -114,7 +89,7 @@ class RayExecutor(Executor):
         RayOptions(address=address, workers=workers, gpus_per_worker=gpus_per_worker,
                    cpus_per_worker=cpus_per_worker, frames_per_task=frames_per_task)  # checks the values
         if task_retries < 0:
-            raise _error(f"task retries must be >= 0, got {task_retries}")
+            raise AnnotateError(f"task retries must be >= 0, got {task_retries}")
         import_ray()  # a missing Ray stops the run before anything else
         self.address = address
         self.workers = workers
@@ -142,27 +117,25 @@ class RayExecutor(Executor):
             except Exception as exc:  # noqa: BLE001 - any failure to connect is the address's problem
                 first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
                 where = f"--ray-address {address}" if self.address else (f"RAY_ADDRESS={address}" if address else "a local Ray")
-                raise _error(f"{where}: cannot connect to a Ray cluster ({first[:300]})") from None
+                raise AnnotateError(f"{where}: cannot connect to a Ray cluster ({first[:300]})") from None
             self._connected_here = True
         res = ray.cluster_resources()
         cpus, gpus = float(res.get("CPU", 0)), float(res.get("GPU", 0))
-        from annotate.engine import _backend_class
-
-        in_process = _backend_class(cfg).loads_weights
+        in_process = backend_class_of(cfg).loads_weights
         device = str(cfg.backend_options.get("device") or "auto")
         g = self.gpus_per_worker
         if g is None:
             g = 1.0 if in_process and device != "cpu" and gpus > 0 else 0.0
         if g > 0 and gpus == 0:
             self.close_connection()
-            raise _error(f"--gpus-per-worker {g:g}: the Ray cluster has no GPU (`ray status` lists its resources)")
+            raise AnnotateError(f"--gpus-per-worker {g:g}: the Ray cluster has no GPU (`ray status` lists its resources)")
         if g == 0 and in_process and device.startswith("cuda"):
             self.close_connection()
-            raise _error(f"--device {device} with no GPU per worker: give --gpus-per-worker (the cluster has {gpus:g} GPUs)")
+            raise AnnotateError(f"--device {device} with no GPU per worker: give --gpus-per-worker (the cluster has {gpus:g} GPUs)")
         n = self.workers or (max(1, int(gpus // g)) if g > 0 else 1)
         if n * g > gpus + 1e-9 or n * self.cpus_per_worker > cpus + 1e-9:
             self.close_connection()
-            raise _error(f"{n} worker(s) x (--gpus-per-worker {g:g}, --cpus-per-worker {self.cpus_per_worker:g}) need "
+            raise AnnotateError(f"{n} worker(s) x (--gpus-per-worker {g:g}, --cpus-per-worker {self.cpus_per_worker:g}) need "
                          f"{n * g:g} GPUs and {n * self.cpus_per_worker:g} CPUs; the Ray cluster has {gpus:g} GPUs and "
                          f"{cpus:g} CPUs (`ray status`)")
         per_worker = _per_worker_cfg(cfg, n)
@@ -188,7 +161,7 @@ class RayExecutor(Executor):
         if backend is not None:
             if backend.loads_weights:
                 self.close_connection()
-                raise _error("a backend loaded in this process cannot run on Ray workers: let each worker load it")
+                raise AnnotateError("a backend loaded in this process cannot run on Ray workers: let each worker load it")
             settings = dict(backend.settings)  # a served backend: what the driver's probe found
             backend.close()
         return RayExecution(self, base, encoder, settings)
@@ -205,11 +178,11 @@ def check_reachable(address: str, flag: str = "--ray-address", timeout: float = 
     hostport = address.split("://", 1)[1] if "://" in address else address
     host, sep, port = hostport.rpartition(":")
     if not sep or not host or not port.isdigit():
-        raise _error(f"{flag} {address}: expected HOST:PORT of a Ray head (e.g. 10.0.0.1:6379), ray://HOST:PORT or auto")
+        raise AnnotateError(f"{flag} {address}: expected HOST:PORT of a Ray head (e.g. 10.0.0.1:6379), ray://HOST:PORT or auto")
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
     except OSError as exc:
-        raise _error(f"{flag} {address}: no Ray head answers there ({exc.strerror or exc}); start one with "
+        raise AnnotateError(f"{flag} {address}: no Ray head answers there ({exc.strerror or exc}); start one with "
                      f"`ray start --head --port {port}`") from None
 
 
@@ -243,9 +216,6 @@ class RayExecution(Execution):
         return {"executor": {"name": "ray", **self.ex.cluster, **self.counts, "worker_processes": self.workers}}
 
     def rows(self, frames: Iterable) -> Iterator[dict]:
-        from annotate.backends import BackendUnavailable
-        from annotate.scheduler import frame_row
-
         frames = list(frames)
         pending = {f.key: f for f in frames}
         k = self.ex.cluster["frames_per_task"]
@@ -275,8 +245,6 @@ class RayExecution(Execution):
     def _pass(self, frames: list, per_task: int, retries: int) -> Iterator[dict]:
         """Stream ``frames`` through the actor pool in tasks of ``per_task`` frames; yield the rows that
         came back (a task whose worker kept dying yields none)."""
-        import pyarrow as pa
-
         ray = import_ray()
         if not frames:
             return
@@ -312,11 +280,9 @@ class RayExecution(Execution):
                 if self.stopped is not None:  # every server down: no task would get further
                     return
         except Exception as exc:
-            from annotate.engine import AnnotateError
-
             if isinstance(exc, AnnotateError):
                 raise
-            raise _error(f"the Ray workers failed: {_cause(exc)}") from exc
+            raise AnnotateError(f"the Ray workers failed: {_cause(exc)}") from exc
         finally:
             dctx.max_errored_blocks, dctx.enable_progress_bars = saved
             for lg, lv in zip(quiet, levels):
@@ -341,8 +307,6 @@ class RayExecution(Execution):
 
 def _records(frames: list):
     """Frames as the plain records that cross to workers."""
-    import pyarrow as pa
-
     return pa.table({
         "key": [f.key for f in frames], "source": [f.source for f in frames],
         "image_path": [f.image_path for f in frames],
@@ -408,26 +372,17 @@ class AnnotateWorker:
     def __init__(self, spec: dict) -> None:
         from transformers.utils import logging as hf_logging
 
-        from annotate.engine import (
-            Prompts,
-            _encoder_device,
-            open_backend,
-            set_identity_for,
-        )
-        from annotate.scheduler import WorkContext
-        from store.encoder import load_encoder
-
         hf_logging.disable_progress_bar()
         cfg = spec["cfg"]
         self.dim, self.encoder_id = spec["dim"], spec["encoder_id"]
-        encoder = load_encoder(cfg.encoder, device=_encoder_device(cfg))
+        encoder = load_encoder(cfg.encoder, device=encoder_device(cfg))
         if (encoder.id, encoder.dim) != (self.encoder_id, self.dim):
-            raise _error(f"the text encoder on this worker is {encoder.id} ({encoder.dim}-d), the driver's is "
+            raise AnnotateError(f"the text encoder on this worker is {encoder.id} ({encoder.dim}-d), the driver's is "
                          f"{self.encoder_id} ({self.dim}-d): give every node the same --encoder")
         backend = open_backend(cfg)
         mine = set_identity_for(cfg, encoder.id, backend)["annotation_set"]
         if mine != spec["base"]["annotation_set"]:
-            raise _error(f"the model on this worker gives annotation set {mine}, the driver's gives "
+            raise AnnotateError(f"the model on this worker gives annotation set {mine}, the driver's gives "
                          f"{spec['base']['annotation_set']}: give every node the same --model files")
         self.ctx = WorkContext(cfg=cfg, prompts=Prompts(cfg), backend=backend, encoder=encoder, base=spec["base"])
         import ray
@@ -438,13 +393,6 @@ class AnnotateWorker:
         self._last_stats = backend.stats()
 
     def __call__(self, batch):
-        import pyarrow as pa
-
-        import schemas
-        from annotate.backends import BackendUnavailable
-        from annotate.scheduler import annotate_frames
-        from annotate.sources.base import Frame
-
         frames = [Frame(key=r["key"], image_path=r["image_path"], source=r["source"],
                         meta=json.loads(r["meta"]) if r["meta"] else {}) for r in batch.to_pylist()]
         rows, stopped = [], None
@@ -468,4 +416,5 @@ class AnnotateWorker:
         return pa.table({ROWS: [sink.getvalue()], INFO: [json.dumps(info, default=str)]})
 
 
-__all__ = ["ALONE_RETRIES", "INSTALL", "TASK_RETRIES", "AnnotateWorker", "RayExecution", "RayExecutor", "check_reachable", "import_ray"]
+__all__ = ["ALONE_RETRIES", "INSTALL", "TASK_RETRIES", "AnnotateWorker", "RayExecution", "RayExecutor", "RayOptions",
+           "check_reachable", "import_ray"]
