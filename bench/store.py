@@ -57,8 +57,9 @@ import pyarrow.parquet as pq
 from schemas import ALL_COMBINATIONS, CATEGORIES, OPTIONS, annotation_schema, format_command, onehot
 from store import StoreWriter, open_store, sidecar
 from store.dataloader import AnnotationDataset
-from store.memory import MemoryBuffer, add_features, normalise_rows
+from store.memory import MemoryBuffer, add_features
 from store.reader import DEFAULT_LOOKUP_COLUMNS
+from store.vectors import normalise_rows
 from store.writer import parquet_options
 
 ENCODER = "sentence-transformers/all-MiniLM-L6-v2"

@@ -27,7 +27,7 @@ Defined behaviour at the edges:
 
 Search is exact by default: rows are L2-normalised once at open into one float32 matrix, a query is
 one matmul plus an ``argmax`` (k=1) or ``argpartition`` (k>1), done over row chunks so the score block
-stays under :data:`SCORE_BLOCK_BYTES` for a 1M x 256 buffer and any batch. With ``faiss`` installed
+stays under :data:`store.vectors.SCORE_BLOCK_BYTES` for a 1M x 256 buffer and any batch. With ``faiss`` installed
 (the optional extra ``faiss``) an index ``faiss-flat`` / ``faiss-hnsw`` / ``faiss-ivf`` can be used
 instead; :meth:`MemoryBuffer.recall` measures an approximate index against exact search.
 """
@@ -51,6 +51,7 @@ from schemas.errors import RealadError
 from store.atomic import atomic_write_bytes, atomic_write_parquet
 from store.manifest import FEATURES_DIR, FEATURES_FORMAT, FEATURES_MANIFEST_VERSION, locked
 from store.reader import open_store
+from store.vectors import exact_topk, normalise_rows
 
 MANIFEST = "manifest.json"
 #: The tag a feature manifest had before it took the store manifest's style (still read).
@@ -61,8 +62,6 @@ DEFAULT_COLUMNS = ("strategy_text", "strategy_embedding", "command_onehot", "com
                    "strategy_valid", "command_valid")
 #: Rows per Parquet row group of a feature part: reads decode row groups in parallel.
 ROWS_PER_ROW_GROUP = 65536
-#: Upper bound of the (batch x rows) float32 score block held at once by exact search.
-SCORE_BLOCK_BYTES = 64 << 20
 
 _FEATURE_SET_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -196,51 +195,6 @@ def load_features(store_path: str | os.PathLike, feature_set: str = "default") -
         keep = np.sort(pos.group_by("key").aggregate([("pos", "max")]).column("pos_max").to_numpy())
         keys, feats = keys.take(pa.array(keep)), feats[keep]
     return keys.to_numpy(zero_copy_only=False), feats
-
-
-def normalise_rows(x: np.ndarray, what: str = "query") -> np.ndarray:
-    """Rows of ``x`` scaled to unit L2 norm (float32); a zero row raises ``ValueError`` naming it."""
-    x = np.asarray(x, dtype=np.float32)
-    norms = np.linalg.norm(x, axis=1, keepdims=True)
-    zero = ~(norms[:, 0] > 0) | ~np.isfinite(norms[:, 0])
-    if zero.any():
-        raise ValueError(f"{what} row(s) {np.flatnonzero(zero)[:5].tolist()} are zero or non-finite: no cosine similarity")
-    return x / norms
-
-
-def exact_topk(matrix: np.ndarray, queries: np.ndarray, k: int,
-               block_bytes: int = SCORE_BLOCK_BYTES) -> tuple[np.ndarray, np.ndarray]:
-    """Top-k inner products of each query against the rows of ``matrix`` (both float32, normalised).
-
-    Returns ``(rows (B, k) int64, scores (B, k) float32)`` sorted by descending score. Work goes over
-    row chunks so at most ``block_bytes`` of scores exist at once.
-    """
-    n = matrix.shape[0]
-    b = queries.shape[0]
-    k = min(k, n)
-    chunk = max(k, min(n, block_bytes // (4 * max(b, 1))))
-    best_rows = np.empty((b, 0), dtype=np.int64)
-    best_scores = np.empty((b, 0), dtype=np.float32)
-    for start in range(0, n, chunk):
-        scores = queries @ matrix[start:start + chunk].T  # (B, c)
-        if k == 1:
-            idx = np.argmax(scores, axis=1)[:, None]
-        elif k < scores.shape[1]:
-            idx = np.argpartition(-scores, k - 1, axis=1)[:, :k]
-        else:
-            idx = np.broadcast_to(np.arange(scores.shape[1]), (b, scores.shape[1]))
-        sc = np.take_along_axis(scores, idx, axis=1)
-        if start == 0 and chunk >= n:
-            best_rows, best_scores = idx.astype(np.int64), sc
-            break
-        best_rows = np.concatenate([best_rows, idx + start], axis=1)
-        best_scores = np.concatenate([best_scores, sc], axis=1)
-        if best_rows.shape[1] > k:
-            keep = np.argpartition(-best_scores, k - 1, axis=1)[:, :k]
-            best_rows = np.take_along_axis(best_rows, keep, axis=1)
-            best_scores = np.take_along_axis(best_scores, keep, axis=1)
-    order = np.argsort(-best_scores, axis=1, kind="stable")
-    return np.take_along_axis(best_rows, order, axis=1), np.take_along_axis(best_scores, order, axis=1)
 
 
 @dataclass

@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from schemas import CATEGORIES, ONEHOT_SIZE, PROB_SIZE
+from schemas import CATEGORIES, ONEHOT_SIZE, OPTIONS, PROB_SIZE
 from store import sidecar
 from store.arrays import fill
 from store.confine import check_statements, confine, connect
@@ -39,6 +39,7 @@ from store.reviews import attach_reviews
 from store.runs import embedding_origins, served_by
 from store.selection import SET_ID_RE, enclosed, matching_sets, selected_keys
 from store.shards import Shard, StoreContents, load_contents
+from store.vectors import exact_topk, normalise_rows
 from store.views import create_views
 from store.writer import SET_INFO_COLUMNS
 
@@ -578,8 +579,6 @@ class Store:
     # -- search by meaning ---------------------------------------------------------------------------
     def _search_matrix(self, sid: str, where: str | None) -> tuple[pa.Array, np.ndarray]:
         """Keys and unit-row embedding matrix of the set's current rows that have an embedding."""
-        from store.memory import normalise_rows
-
         if (sid, where) not in self._searchable:
             pred = "strategy_embedding IS NOT NULL" + (f" AND {enclosed(where, 'where')}" if where else "")
             keys = selected_keys(self.connection(), pred, sid, relation=self._predicate_relation())
@@ -595,13 +594,10 @@ class Store:
         ``similarity`` (cosine), ``strategy_text``, the four commands, ``command_valid``.
 
         ``text`` is embedded with the store's own encoder (see :mod:`store.embedfn`); the search is the
-        memory buffer's exact one (:func:`store.memory.exact_topk`) over the current rows of the set
+        memory buffer's exact one (:func:`store.vectors.exact_topk`) over the current rows of the set
         that have an embedding (and satisfy ``where``, if given). The first search per set loads its
         embeddings; later ones cost one matrix-vector product.
         """
-        from schemas import OPTIONS
-        from store.memory import exact_topk, normalise_rows
-
         if not isinstance(text, str) or not text.strip():
             raise ValueError(f"search text must be a non-empty string, got {text!r}")
         require_utf8(text, "the search text")

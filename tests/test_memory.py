@@ -11,14 +11,8 @@ from store_rows import ENCODER, expected_choices, expected_embedding, make_table
 
 from schemas import onehot
 from store import StoreWriter, open_store
-from store.memory import (
-    FeatureDimError,
-    MemoryBuffer,
-    add_features,
-    exact_topk,
-    load_features,
-    normalise_rows,
-)
+from store.memory import FeatureDimError, MemoryBuffer, add_features, load_features
+from store.vectors import exact_topk, normalise_rows
 
 DIM = 8  # strategy embedding size
 F = 12  # environment feature size
