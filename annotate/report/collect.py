@@ -17,14 +17,14 @@ for byte (with the same DuckDB, whose ``hash`` it is), and a set's gallery shows
 size is bounded by the sample: thumbnails are about 320 px wide JPEGs (each image embedded once,
 however many cards show it), so the default 200 frames give a page of a few MB.
 
-Rendering (escaping, thumbnails) lives in :mod:`annotate.report.html`.
+The page's data classes are :mod:`annotate.report.data`; rendering (escaping, thumbnails) lives in
+:mod:`annotate.report.html`, writing the page in :func:`annotate.report.write_report`.
 """
 from __future__ import annotations
 
-import os
-import time
+import hashlib
+import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +32,17 @@ import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from annotate.evaluate import EvalError, EvalReport, check_reference, compare_sets, evaluate, stored_reference
+from annotate.report.data import DEFAULT_PAIRS, DEFAULT_SAMPLE, Comparison, ReportData, ReviewPage, SetSection
+from annotate.review import draw_sample
 from schemas import CATEGORIES
 from store.errors import StoreError
 from store.reader import Store
+from store.references import reference_path
+from store.reviews import FIELDS, store_identity
 from store.runs import run_records
 from store.stats import store_stats
 
-#: Frames in each set's gallery unless ``--sample`` says otherwise.
-DEFAULT_SAMPLE = 200
-#: Disagreeing frames shown side by side per pair of sets (and per set against a reference).
-DEFAULT_PAIRS = 24
 #: Example frames shown per failure reason.
 EXAMPLES_PER_FAILURE = 2
 
@@ -53,76 +54,6 @@ FRAME_COLUMNS = ("key", "annotation_set", "source", "image_path", "strategy_text
 
 class ReportError(StoreError):
     """The report cannot be made as asked (bad ``--where``, bad sample size, unknown set, ...)."""
-
-
-@dataclass
-class Comparison:
-    """One annotation set against something: a reference or another set (``against`` is its set id)."""
-
-    against: str | None  # another set's id, or None for the reference
-    figures: dict[str, Any]  # category -> CategoryReport.to_dict() of annotate.evaluate
-    not_compared: dict[str, str]
-    with_reference: int
-    disagreements: int  # (key, category) pairs
-    disagreeing_keys: int
-    frames: list[tuple[dict[str, Any], dict[str, Any] | None, dict[str, str]]] = field(default_factory=list)
-    #: per shown key: (row of the set, row of the other set or None, {category: other's option})
-    keys: list[str] = field(default_factory=list)  # the keys drawn for ``frames``
-    theirs: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {category: other's option}
-
-
-@dataclass
-class SetSection:
-    """What the page shows of one annotation set."""
-
-    stats: dict[str, Any]  # the set's entry of store_stats
-    runs: list[dict[str, Any]]
-    failures: list[dict[str, Any]]  # store_stats failures, each with "examples": [row, ...]
-    gallery: list[dict[str, Any]]
-    gallery_matching: int  # rows that satisfy --where (all rows without it)
-    reference: Comparison | None = None
-    refdiff: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {category: reference option}
-    reviewed: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {field: verdict} the store keeps
-
-
-@dataclass
-class ReviewPage:
-    """What review mode shows (``--review N``): the cards drawn and what the download names."""
-
-    sample: Any  # annotate.review.ReviewSample
-    rows: list[dict[str, Any]]  # the current row of each card, in the sample's order
-    reference: dict[str, dict[str, str]]  # key -> {category: reference option} (stated values only)
-    page: dict[str, Any]  # id, seed, sample
-    store: dict[str, Any]  # store.reviews.store_identity and the store's path
-    models: dict[str, str] = field(default_factory=dict)  # set id -> model id, for the cards
-
-
-@dataclass
-class ReportData:
-    """Everything :func:`annotate.report.html.render` turns into the page."""
-
-    stats: dict[str, Any]
-    sets: list[SetSection]
-    pairs: list[Comparison]  # each pair once; ``against`` set, the other in ``pair_of``
-    pair_of: list[str]
-    options: dict[str, Any]
-    reference_info: dict[str, Any] | None = None
-    notes: list[str] = field(default_factory=list)
-    review: ReviewPage | None = None
-
-
-@dataclass
-class ReportResult:
-    """What :func:`write_report` did."""
-
-    path: Path
-    bytes: int
-    frames: int  # gallery cards
-    images: int  # distinct thumbnails embedded
-    missing_images: int
-    seconds: float
-    notes: list[str]
-    review: int = 0  # cards in review mode
 
 
 # -- sampling and rows --------------------------------------------------------------------------------
@@ -275,8 +206,6 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
     notes: list[str] = [f"skipped (unreadable shard): {s}" for s in stats["skipped"]]
     evaluation = None
     if reference is not None and chosen:
-        from annotate.evaluate import evaluate
-
         only = chosen[0] if len(chosen) == 1 else None
         evaluation = {s.set_id: s for s in evaluate(st, reference, only, reference_info=reference_info).sets
                       if s.set_id in chosen}
@@ -288,16 +217,12 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
         found[sid] = _failure_keys(st, sid, failures, seed)
         section = SetSection(info, _runs(st, sid, records), failures, [], matching)
         if evaluation is not None and sid in evaluation:
-            from annotate.evaluate import EvalReport
-
             one = EvalReport(str(st.root), {}, [evaluation[sid]])
             section.reference = _comparison(one, st, sid, None, pairs, seed)
             section.refdiff = _by_key(evaluation[sid].disagreements, gallery_keys[sid])
         sections.append(section)
     pair_list, pair_of = [], []
     if len(chosen) > 1:
-        from annotate.evaluate import EvalError, compare_sets
-
         for i, a in enumerate(chosen):
             for b in chosen[i + 1:]:
                 try:
@@ -341,30 +266,19 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
 
 def _review_reference(st: Store, reference: pa.Table | None) -> pa.Table | None:
     """The reference review cards show: the one given, else the one the store keeps, else none."""
-    from store.references import reference_path
-
     if reference is not None or not reference_path(st.root).is_file():
         return reference
-    from annotate.evaluate import stored_reference
 
     return stored_reference(st)[0]
 
 
 def _review_sample(st: Store, n: int, seed: int, sets: list[str], reference: pa.Table | None) -> Any:
-    from annotate.review import draw_sample
-
     return draw_sample(st, n, seed=seed, sets=sets, reference=reference)
 
 
 def _review_page(st: Store, drawn: Any, rows: dict[tuple[str, str], dict[str, Any]], ref: pa.Table | None,
                  options: dict[str, Any]) -> ReviewPage:
     """The cards' rows and reference values, and the identities the download names."""
-    import hashlib
-    import json
-
-    from annotate.evaluate import check_reference
-    from store.reviews import store_identity
-
     keys = {c.key for c in drawn.cards}
     stated: dict[str, dict[str, str]] = {}
     if ref is not None:
@@ -383,27 +297,9 @@ def _review_page(st: Store, drawn: Any, rows: dict[tuple[str, str], dict[str, An
 
 def _stored_verdicts(st: Store, set_id: str, keys: list[str]) -> dict[str, dict[str, str]]:
     """key -> {field: verdict} of the current verdicts the store keeps on these gallery keys."""
-    from store.reviews import FIELDS
-
     if not keys:
         return {}
     cols = ", ".join(f"review_{f}" for f in FIELDS)
     found = st.sql(f"SELECT key, {cols} FROM annotations_reviewed WHERE annotation_set = $s AND reviewed "
                    "AND key IN (SELECT unnest($k))", {"s": set_id, "k": keys}).to_pylist()
     return {r["key"]: {f: r[f"review_{f}"] for f in FIELDS if r[f"review_{f}"] is not None} for r in found}
-
-
-def write_report(st: Store, out: str | os.PathLike, **options: Any) -> ReportResult:
-    """Collect, render and atomically write the page to ``out`` (options as :func:`collect_report`)."""
-    from annotate.report.html import render
-    from store.outputs import write_output
-
-    t0 = time.perf_counter()
-    data = collect_report(st, **options)
-    page = render(data)
-    text = page.html.encode()
-    write_output(out, lambda fh: fh.write(text), "--out", [str(st.root)])
-    return ReportResult(Path(out), len(text), sum(len(s.gallery) for s in data.sets), page.images,
-                        page.missing_images, time.perf_counter() - t0, data.notes + page.notes,
-                        len(data.review.rows) if data.review is not None else 0)
-

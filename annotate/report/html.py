@@ -1,4 +1,4 @@
-"""The page of ``realad report``: HTML from :class:`annotate.report.ReportData`, thumbnails, escaping.
+"""The page of ``realad report``: HTML from :class:`annotate.report.data.ReportData`, thumbnails, escaping.
 
 Everything that comes from a store is untrusted text (a VLM can answer ``<script>``): every such
 string reaches the page through :func:`esc` (``html.escape`` with quotes) and the one JSON block
@@ -24,7 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from annotate.report.collect import Comparison, ReportData, ReviewPage, SetSection
+from PIL import Image
+
+from annotate.images import load_image
+from annotate.report.data import Comparison, ReportData, ReviewPage, SetSection
+from annotate.review import FORMAT, VERSION, page_asset
 from schemas import CATEGORIES, OPTIONS
 from store.reviews import FIELDS
 
@@ -73,10 +77,6 @@ class Thumb:
 
 def thumbnail(path: str, index: int, width: int = THUMB_WIDTH, prefix: str = "i") -> Thumb:
     """A ``width``-px JPEG of the image at ``path``, or the reason there is none (never raises)."""
-    from PIL import Image
-
-    from annotate.images import load_image
-
     try:
         # the JPEG DCT scale is chosen to keep these pixels: 1/4 of a 1600x900 frame (400x225), not 1/2
         loaded = load_image(path, max_pixels=width * width // 2)
@@ -443,8 +443,6 @@ def _review_section(r: ReviewPage, thumbs: dict[str, Thumb]) -> str:
 
 def _review_data(r: ReviewPage) -> dict[str, Any]:
     """What the script needs to write the review file (annotate.review.fileformat)."""
-    from annotate.review import FORMAT, VERSION
-
     return {"format": FORMAT, "version": VERSION, "page": r.page, "store": r.store, "fields": list(FIELDS),
             "cards": [{"key": c.key, "annotation_set": c.annotation_set, "answers": _review_answers(row)}
                       for c, row in zip(r.sample.cards, r.rows)]}
@@ -472,7 +470,6 @@ def render(data: ReportData) -> Page:
         notes.append(f"{len(missing)} of {len(thumbs)} images could not be shown (placeholders in the gallery); "
                      f"first: {first}")
     st = data.stats
-    from annotate.review import page_asset
 
     css = (_HERE / "report.css").read_text() + page_asset("review.css")
     js = (_HERE / "report.js").read_text()
