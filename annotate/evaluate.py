@@ -41,9 +41,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from annotate.reference import load_reference, reference_info
 from schemas import CATEGORIES, OPTIONS
 from schemas.errors import RealadError
 from store import Store, open_store
+from store.references import reference_path
 
 #: Datasets whose frames a reference can describe (the ``dataset`` column of a reference table).
 REFERENCE_DATASETS: tuple[str, ...] = ("nuscenes", "bench2drive")
@@ -505,9 +507,6 @@ def _check_dataset(sources: set[str], datasets: Sequence[str]) -> None:
 
 def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
     """The reference a store keeps (``realad store add-reference``) and what describes it in a report."""
-    from annotate.reference import load_reference, reference_info
-    from store.references import reference_path
-
     path = reference_path(st.root)
     if not path.is_file():
         raise EvalError(f"store {st.root} keeps no reference: give --reference FILE or --reference-root ROOT "

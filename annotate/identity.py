@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from annotate.backends import resolve_model
 from store.identity import folder_id
 
 
@@ -14,8 +15,6 @@ def model_identity(model: str | os.PathLike) -> str:
     A hub id keeps its name (``hub:Qwen/Qwen2-VL-2B-Instruct@<digest>``), so two machines with the
     same snapshot agree; a local folder is identified by :func:`folder_id`.
     """
-    from annotate.backends import resolve_model
-
     s = str(model)
     folder = resolve_model(s)
     if s == "demo":

@@ -67,7 +67,11 @@ import numpy as np
 import pyarrow as pa
 
 import schemas
+from annotate.sources import open_source
+from annotate.sources.base import json_objects
+from annotate.sources.nuscenes import CHANNEL
 from schemas.errors import RealadError
+from store.outputs import write_output
 
 FORMAT = "realad-reference/1"
 METADATA_KEY = b"realad.reference"
@@ -308,8 +312,6 @@ class _Pose:
 
 def nuscenes_rows(src, rules: Rules) -> list[dict[str, Any]]:
     """Reference rows of a :class:`~annotate.sources.nuscenes.NuScenesSource`, one per frame."""
-    from annotate.sources.nuscenes import CHANNEL
-
     lidar = "LIDAR_TOP"
     walked = list(src.walk((CHANNEL, lidar)))
     table_dir = src.table_dir
@@ -465,8 +467,6 @@ def compute_reference(root: str | os.PathLike, source: str, constants: Rules | d
     source and its options are in the table's schema metadata (:func:`reference_info`); problems
     the source met (a sample without LIDAR_TOP, ...) are listed there too.
     """
-    from annotate.sources import open_source
-
     if source not in DATASETS:
         raise ReferenceError(f"no reference rules for source {source!r}; choose one of {', '.join(DATASETS)}")
     rules = constants if isinstance(constants, Rules) else Rules.with_overrides(constants)
@@ -504,8 +504,6 @@ def write_reference(table: pa.Table, path: str | os.PathLike) -> Path:
     """Write ``table`` to ``path`` (``.parquet`` or ``.jsonl``) by :func:`store.outputs.write_output`:
     atomically onto a regular or new file, through a FIFO or device, never inside a store."""
     import pyarrow.parquet as pq
-
-    from store.outputs import write_output
 
     path = Path(path)
     kind = _kind(path)
@@ -549,7 +547,6 @@ def load_reference(path: str | os.PathLike) -> pa.Table:
             raise ReferenceError(f"{path}: columns of unexpected types ({exc})") from None
     else:
         info, rows = {}, []
-        from annotate.sources.base import json_objects
 
         with open(path, encoding="utf-8") as f:
             for n, obj in json_objects(f, path, ReferenceError):

@@ -27,6 +27,7 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 
+from store.encoder import DEFAULT, DEFAULT_ENCODER_ID, EncoderError, encoder_id_for, load_encoder
 from store.errors import EncoderUnavailableError
 from store.runs import encoder_folders
 
@@ -54,8 +55,6 @@ class StoreEncoder:
         self._lock = threading.Lock()
 
     def _candidates(self) -> list[str]:
-        from store.encoder import DEFAULT, DEFAULT_ENCODER_ID
-
         if self.spec is not None:
             return [self.spec]
         out = [DEFAULT] if self.encoder_id == DEFAULT_ENCODER_ID else []
@@ -63,8 +62,6 @@ class StoreEncoder:
 
     def resolve(self) -> str:
         """The encoder spec to load (``default`` or a folder), checked against the store's id."""
-        from store.encoder import EncoderError, encoder_id_for
-
         tried = []
         for spec in self._candidates():
             try:
@@ -88,8 +85,6 @@ class StoreEncoder:
         """The loaded :class:`store.encoder.TextEncoder` (loaded on first call)."""
         with self._lock:
             if self._encoder is None:
-                from store.encoder import EncoderError, load_encoder
-
                 spec = self.resolve()
                 try:
                     enc = load_encoder(spec, device=self.device)

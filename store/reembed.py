@@ -37,11 +37,13 @@ import pyarrow as pa
 
 from schemas import annotation_schema, set_identity
 from store.atomic import atomic_write_bytes
+from store.encoder import EncoderError, encoder_id_for, load_encoder
 from store.errors import StoreError
 from store.manifest import read_manifest
 from store.outputs import is_store_folder, store_holding
 from store.progress import Progress, format_eta
 from store.reader import Store, open_store, pending
+from store.references import add_reference, reference_path
 from store.runs import EMBED_KIND, RUNS_DIR, embedding_origins, new_run_id
 from store.writer import StoreWriter
 
@@ -134,8 +136,6 @@ def _copy_reference(src: Path, out: Path) -> None:
     """The source's reference commands (they are keyed by frame, not by encoder) into the new store."""
     import pyarrow.parquet as pq
 
-    from store.references import add_reference, reference_path
-
     if reference_path(src).is_file() and not reference_path(out).is_file():
         add_reference(out, pq.read_table(reference_path(src)))
 
@@ -168,8 +168,6 @@ def reembed(source: str | os.PathLike, out: str | os.PathLike, encoder: str = "d
 
     ``text_encoder`` may be passed already loaded (benchmarks); ``on_shard`` is told each shard written.
     """
-    from store.encoder import EncoderError, encoder_id_for, load_encoder
-
     if rows_per_shard < 1 or batch_size < 1:
         raise ReembedError("--rows-per-shard and --batch-size must be at least 1")
     t0 = time.monotonic()

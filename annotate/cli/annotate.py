@@ -2,15 +2,18 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import typer
 
 import prompts as prompt_registry
+from annotate import engine
 from annotate.backends import BackendOptions
 from annotate.backends.openai import ServedOptions
 from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION
 from annotate.cli.fields import field_help, option
 from annotate.config import AnnotateConfig, AnnotateError, RayOptions, parse_part
+from annotate.replay import replay_config
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -170,11 +173,6 @@ def annotate_cmd(
 
     --part i/N (alias --shard) annotates one machine's part of the keys; a store shard is one of its Parquet files.
     """
-    from dataclasses import asdict
-
-    from annotate.engine import BackendStopped, run_annotate
-    from annotate.replay import replay_config
-
     params = {name: value for name, value in ctx.params.items()}
     try:
         if from_run:
@@ -183,8 +181,8 @@ def annotate_cmd(
             cfg, provenance = replay_config(from_run, overrides, progress=not quiet)
         else:
             cfg, provenance = AnnotateConfig(**_fresh_config(ctx, params), progress=not quiet), None
-        summary = run_annotate(cfg, provenance=provenance)
-    except BackendStopped as exc:  # started, then every server went down: finished frames are committed
+        summary = engine.run_annotate(cfg, provenance=provenance)  # looked up here: tests replace it
+    except engine.BackendStopped as exc:  # started, then every server went down: finished frames are committed
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)
     except _user_errors() as exc:

@@ -17,6 +17,7 @@ import duckdb
 import pyarrow as pa
 import typer
 
+from annotate import reference as ref_module
 from annotate.sources import SOURCES
 from store.errors import StoreError
 from store.jsonout import dumps, to_plain
@@ -51,8 +52,6 @@ def reference_table(reference: str | None, root: str | None, source: str | None,
                     split: str | None) -> tuple[pa.Table, dict]:
     """The reference of ``realad eval`` and ``realad report`` (``--reference FILE`` or ``--reference-root ROOT
     --source S``): its table and what describes it in the report (where it came from, its rules)."""
-    from annotate import reference as ref_module
-
     if reference is not None:
         if root is not None or source is not None or version is not None or split is not None:
             raise ValueError("--reference FILE takes no --reference-root / --source / --version / --split "

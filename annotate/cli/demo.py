@@ -3,6 +3,10 @@ from __future__ import annotations
 
 import typer
 
+from annotate.backends import BackendError
+from annotate.demo.run import run_demo
+from annotate.engine import AnnotateError
+
 
 def register(app: typer.Typer) -> None:
     """Add ``realad demo`` to the ``realad`` app."""
@@ -14,10 +18,6 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Annotate generated driving scenes with the bundled demo model, end to end, offline."""
-        from annotate.backends import BackendError
-        from annotate.demo.run import run_demo
-        from annotate.engine import AnnotateError
-
         try:
             run_demo(out, frames, progress=not quiet, echo=typer.echo)
         except (AnnotateError, BackendError, ValueError) as exc:

@@ -6,10 +6,14 @@ Both turn store errors into one ``error: ...`` line and exit code 2, like the ot
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import typer
 
 from annotate.cli.common import SKIP_BAD, cli_errors, format_table, open_for_command, plain
+from annotate.reference import load_reference
+from store.reembed import reembed
+from store.references import add_reference
 
 _ENCODER_HELP = ("Folder of the store's own text encoder, where its run records do not name one that exists "
                  "here (the default encoder needs none).")
@@ -52,10 +56,6 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
         skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Re-embed every stored strategy with another text encoder into a new store; the VLM does not run."""
-        from dataclasses import asdict
-
-        from store.reembed import reembed
-
         with cli_errors():
             if not quiet:
                 from transformers.utils import logging as hf_logging
@@ -95,9 +95,6 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Keep reference commands in the store: SQL and where= predicates then see them as ref_* columns
         of the view `annotations_ref` (e.g. `direction = ref_direction`)."""
-        from annotate.reference import load_reference
-        from store.references import add_reference
-
         with cli_errors():
             path = add_reference(store, load_reference(reference))
             st = open_for_command(store, False)

@@ -13,15 +13,20 @@ from pathlib import Path
 import pyarrow as pa
 import typer
 
+from annotate import reference as ref_module
 from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, reference_table
+from annotate.evaluate import EvalError, compare_sets, evaluate
+from annotate.evaluate_plots import PlotsUnavailable, write_plots
+from annotate.review import read_reviews, score_reviews
+from annotate.sources import SourceError
+from store import StoreError, open_store
+from store.outputs import check_output, check_output_folder, write_output, write_output_text
 
 
 def write_disagreements(table: pa.Table, path: str) -> None:
     """The disagreement list as .jsonl, .csv or .parquet (by the file's suffix), written atomically."""
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
-
-    from store.outputs import write_output, write_output_text
 
     suffix = disagreements_suffix(path)
     if suffix == ".parquet":
@@ -42,9 +47,6 @@ def disagreements_suffix(path: str) -> str:
 
 def _human(store: str, files: list[str], skip_bad: bool, reference: tuple | None, as_json: bool) -> str:
     """``realad eval STORE --human FILE ...``: the figures of :mod:`annotate.review.score`."""
-    from annotate.review import read_reviews, score_reviews
-    from store import open_store
-
     with open_store(store, skip_bad=skip_bad) as st:
         for item in st.skipped:
             typer.echo(f"warning: skipped {item}", err=True)
@@ -96,13 +98,6 @@ def register(app: typer.Typer) -> None:
         the share of each field reviewers judged right (95% Wilson interval), what they corrected, how often
         they sided with the annotation against the reference, and their agreement (Cohen's kappa).
         """
-        from annotate import reference as ref_module
-        from annotate.evaluate import EvalError, compare_sets, evaluate
-        from annotate.evaluate_plots import PlotsUnavailable, write_plots
-        from annotate.sources import SourceError
-        from store import StoreError, open_store
-        from store.outputs import check_output, check_output_folder
-
         errors = (EvalError, ref_module.ReferenceError, StoreError, SourceError, PlotsUnavailable, ValueError, OSError)
         try:
             given = [name for name, v in (("--reference", reference), ("--reference-root", reference_root),

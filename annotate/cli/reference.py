@@ -9,7 +9,9 @@ from pathlib import Path
 
 import typer
 
+from annotate import reference as ref
 from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, options_from_flags
+from annotate.sources import SourceError
 from store.outputs import OutputPathError, check_output
 
 #: Problems printed on stderr; the output's header / metadata lists them all.
@@ -39,9 +41,6 @@ def register(app: typer.Typer) -> None:
         and its options. Problems (samples without LIDAR_TOP, ...) go to stderr. Exit status 2 when the
         source cannot be read or an option is refused, 1 when the dataset has no frame.
         """
-        from annotate import reference as ref
-        from annotate.sources import SourceError
-
         try:
             rules = ref.Rules.with_overrides(set_constant)
             if constants:

@@ -17,30 +17,32 @@ import os
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import schemas
+from annotate import parse
+from annotate.backends import GenRequest
+from annotate.demo import motion, scenes
+from annotate.demo.nuscenes_layout import write_nuscenes_layout
+from annotate.demo.scenes import Scene
+from annotate.engine import AnnotateConfig, run_annotate
+from annotate.evaluate import evaluate
+from annotate.reference import compute_reference
+from annotate.report import write_report
 from prompts import load_prompt
 from schemas.errors import RealadError
-
-if TYPE_CHECKING:  # the scene generator (numpy, PIL) loads when a demo runs, not with the CLI
-    from annotate.demo.scenes import Scene
+from store import open_store
 
 GROUND_TRUTH_FILE = "ground_truth.json"
 
 
 def heldout_scenes(n: int, start: int | None = None) -> list[Scene]:
     """``n`` scenes with seeds ``start .. start+n-1`` (default: the held-out range), at 1600x900."""
-    from annotate.demo import scenes
-
     base = scenes.HELDOUT_SEED_BASE if start is None else start
     return [scenes.generate_scene(base + i) for i in range(n)]
 
 
 def ask_commands(backend, scene_list: Sequence[Scene], *, constrained: bool, seed: int | None = None) -> list[str]:
     """The model's answers to the paper's command prompt, one per scene, in scene order."""
-    from annotate.backends import GenRequest
-
     prompt = load_prompt("paper_command").text
     reqs = [GenRequest(image=s.image, prompt=prompt, constrained=constrained, seed=seed) for s in scene_list]
     return backend.generate(reqs)
@@ -48,8 +50,6 @@ def ask_commands(backend, scene_list: Sequence[Scene], *, constrained: bool, see
 
 def parsed_choices(answers: Sequence[str]) -> list[dict | None]:
     """Each answer's command choices (``None`` where the answer is invalid)."""
-    from annotate import parse
-
     out = []
     for a in answers:
         r = parse.parse_command(a)
@@ -80,9 +80,6 @@ def write_demo_dataset(root: Path, frames: int) -> list[str]:
     ``root/ground_truth.json`` maps each sample token to the scene's seed, commands, strategy and
     attributes, so the stored annotations can be compared with what the scenes show.
     """
-    from annotate.demo import motion, scenes
-    from annotate.demo.nuscenes_layout import write_nuscenes_layout
-
     generated = [scenes.generate_scene(scenes.DEMO_SEED_BASE + i) for i in range(frames)]
     tokens = write_nuscenes_layout(root, [[s.image] for s in generated], version="v1.0-mini",
                                    motions=[motion.ego_motion(s.commands) for s in generated],
@@ -110,9 +107,6 @@ class DemoError(RealadError, ValueError):
 
 def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=print) -> dict:
     """Build the dataset, annotate it into ``out/store``, print what happened; returns the figures."""
-    from annotate.engine import AnnotateConfig, run_annotate
-    from store import open_store
-
     if frames < 1:
         raise ValueError(f"--frames must be at least 1, got {frames}")
     out = Path(out).resolve()
@@ -170,15 +164,12 @@ def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=p
     n = max(1, len(rows))
     echo("\nAgreement with the scenes' own commands: "
          + ", ".join(f"{cat} {agree[cat]}/{len(rows)}" for cat in schemas.CATEGORIES))
-    from annotate.evaluate import evaluate
-    from annotate.reference import compute_reference
 
     eval_cmd = f"realad eval {store_dir} --reference-root {root} --source nuscenes --version v1.0-mini"
     reference = compute_reference(root, "nuscenes", version="v1.0-mini")
     quality = evaluate(store_dir, reference, reference_info={"root": str(root)})
     echo(f"\nAgainst the commands the scenes' recorded ego motion implies (`{eval_cmd}`):")
     echo(quality.to_text(confusion=False))
-    from annotate.report import write_report
 
     with open_store(store_dir) as st:  # the same page as `realad report STORE --reference-root ROOT ...`
         page = write_report(st, out / "report.html", reference=reference,

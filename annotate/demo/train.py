@@ -38,7 +38,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from annotate.backends import get_backend
 from annotate.demo import scenes, tiny
+from annotate.demo.run import agreement, ask_commands, heldout_scenes, parsed_choices
 from prompts import load_prompt
 
 #: Where the package looks for the demo model (``--model demo``).
@@ -348,9 +350,6 @@ def train(args: argparse.Namespace) -> dict:
 
 def heldout_quality(model_dir: Path, frames: int) -> dict:
     """Constrained-mode agreement per category on held-out scenes, through the ordinary hf backend."""
-    from annotate.backends import get_backend
-    from annotate.demo.run import agreement, ask_commands, heldout_scenes, parsed_choices
-
     scene_list = heldout_scenes(frames)
     backend = get_backend("hf", str(model_dir), batch_size=8)
     choices = parsed_choices(ask_commands(backend, scene_list, constrained=True))
