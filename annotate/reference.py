@@ -506,7 +506,7 @@ def write_reference(table: pa.Table, path: str | os.PathLike) -> Path:
     import pyarrow.parquet as pq
 
     path = Path(path)
-    kind = _kind(path)
+    kind = file_kind(path)
 
     def fill(fh) -> None:
         if kind == "parquet":
@@ -530,7 +530,7 @@ def load_reference(path: str | os.PathLike) -> pa.Table:
     path = Path(path)
     if not path.is_file():
         raise ReferenceError(f"{path}: no such reference file")
-    kind = _kind(path)
+    kind = file_kind(path)
     if kind == "parquet":
         try:
             table = pq.read_table(path)
@@ -569,7 +569,8 @@ def load_reference(path: str | os.PathLike) -> pa.Table:
     return table.replace_schema_metadata({METADATA_KEY: json.dumps(info).encode()})
 
 
-def _kind(path: Path) -> str:
+def file_kind(path: Path) -> str:
+    """``parquet`` or ``jsonl``, by the name of a reference file; ReferenceError for any other name."""
     name = path.name.lower()
     if name.endswith(".parquet"):
         return "parquet"

@@ -85,7 +85,7 @@ def register(app: typer.Typer) -> None:
 
 def _check_out(path: Path, ref) -> None:
     """Refuse an --out that cannot be written before any table is read."""
-    ref._kind(path)
+    ref.file_kind(path)
     if path.is_dir():
         raise ref.ReferenceError(f"--out {path} is a folder; give a file name ending in .parquet or .jsonl")
     check_output(path, "--out")  # never inside a store folder
