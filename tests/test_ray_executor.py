@@ -302,8 +302,8 @@ def test_worker_backend_counters_are_summed_as_deltas():
                                            ({"cpus_per_worker": 0}, "--cpus-per-worker must be > 0"),
                                            ({"frames_per_task": 0}, "--frames-per-task must be >= 1")])
 def test_ray_options_out_of_range_are_refused_naming_the_flag(options, says):
-    from annotate.engine import AnnotateError
     from annotate.config import RayOptions
+    from annotate.engine import AnnotateError
 
     with pytest.raises(AnnotateError, match=says):
         RayOptions(**options)

@@ -24,9 +24,9 @@ from annotate.backends.openai import ServedOptions
 from annotate.cli import app
 from annotate.cli.annotate import ANNOTATE_FIELDS
 from annotate.cli.fields import field_default, field_docs, undocumented
+from annotate.config import RayOptions
 from annotate.demo.tiny import build_tiny_vlm
 from annotate.engine import AnnotateConfig, AnnotateError
-from annotate.config import RayOptions
 from annotate.replay import read_run_config, replay_config
 
 REPO = Path(__file__).resolve().parents[1]
