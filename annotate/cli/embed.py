@@ -12,8 +12,10 @@ import typer
 
 from annotate.cli.common import SKIP_BAD, cli_errors, format_table, open_for_command, plain
 from annotate.reference import load_reference
+from annotate.review import read_reviews, verdict_table
 from store.reembed import reembed
 from store.references import add_reference
+from store.reviews import add_reviews
 
 _ENCODER_HELP = ("Folder of the store's own text encoder, where its run records do not name one that exists "
                  "here (the default encoder needs none).")
@@ -109,9 +111,6 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Keep human verdicts in the store: SQL and where= predicates then see them as review_* columns of
         the view `annotations_reviewed` (e.g. `review_accepted`: frames a reviewer accepted)."""
-        from annotate.review import read_reviews, verdict_table
-        from store.reviews import add_reviews
-
         with cli_errors():
             st = open_for_command(store, False)
             checked = read_reviews(files, st)  # every file checked before any is kept
