@@ -41,14 +41,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from annotate.reference import load_reference, reference_info
+from annotate.reference import DATASETS, load_reference, reference_info
 from schemas import CATEGORIES, OPTIONS
 from schemas.errors import RealadError
 from store import Store, open_store
 from store.references import reference_path
-
-#: Datasets whose frames a reference can describe (the ``dataset`` column of a reference table).
-REFERENCE_DATASETS: tuple[str, ...] = ("nuscenes", "bench2drive")
 
 
 class EvalError(RealadError, ValueError):
@@ -498,7 +495,7 @@ def _sets_to_evaluate(st: Store, set_id: str | None) -> list[str]:
 
 def _check_dataset(sources: set[str], datasets: Sequence[str]) -> None:
     """Refuse a reference for nuScenes on a store of Bench2Drive rows (or the other way round)."""
-    known = sources & set(REFERENCE_DATASETS)  # folder / manifest rows carry no dataset: the keys decide
+    known = sources & set(DATASETS)  # folder / manifest rows carry no dataset: the keys decide
     if datasets and known and not known & set(datasets):
         raise EvalError(f"the reference is for {', '.join(datasets)} but the store's rows come from "
                         f"{', '.join(sorted(known))} (their source column); give the reference of the "

@@ -76,6 +76,8 @@ from store.outputs import write_output
 FORMAT = "realad-reference/1"
 METADATA_KEY = b"realad.reference"
 HEADER_KEY = "realad_reference"
+#: The datasets whose recorded motion gives a reference (``realad reference --source``, ``--reference-root``)
+#: and whose frames a reference table describes (its ``dataset`` column): the one list of them.
 DATASETS = ("nuscenes", "bench2drive")
 #: CARLA RoadOption values as Bench2DriveZoo reads ``command_near`` (its command2hot subtracts 1).
 ROAD_OPTIONS = {1: "LEFT", 2: "RIGHT", 3: "STRAIGHT", 4: "LANEFOLLOW", 5: "CHANGELANELEFT", 6: "CHANGELANERIGHT"}
@@ -87,7 +89,7 @@ _LANE_OF_ROAD_OPTION = {1: "KEEP_LANE", 2: "KEEP_LANE", 3: "KEEP_LANE", 4: "KEEP
 DECEL_STEP_S = 0.5
 
 
-class ReferenceError(RealadError, ValueError):
+class ReferenceDataError(RealadError, ValueError):
     """The reference cannot be computed or read as asked; the message says what and where."""
 
 
@@ -125,17 +127,17 @@ class Rules:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise ReferenceError(f"constant {f.name} must be a finite number, got {value!r}")
+                raise ReferenceDataError(f"constant {f.name} must be a finite number, got {value!r}")
         positive = ("direction_samples", "turn_offset_m", "horizon_s", "speed_change_threshold_mps",
                     "brake_horizon_s", "hard_brake_mps2", "bench2drive_hz")
         for name in positive:
             if getattr(self, name) <= 0:
-                raise ReferenceError(f"constant {name} must be > 0, got {getattr(self, name)}")
+                raise ReferenceDataError(f"constant {name} must be > 0, got {getattr(self, name)}")
         for name in ("direction_min_future_samples", "stop_speed_mps", "time_tolerance_s"):
             if getattr(self, name) < 0:
-                raise ReferenceError(f"constant {name} must be >= 0, got {getattr(self, name)}")
+                raise ReferenceDataError(f"constant {name} must be >= 0, got {getattr(self, name)}")
         if self.brake_horizon_s < DECEL_STEP_S or self.horizon_s < DECEL_STEP_S:
-            raise ReferenceError(f"horizon_s and brake_horizon_s must be at least one {DECEL_STEP_S} s step")
+            raise ReferenceDataError(f"horizon_s and brake_horizon_s must be at least one {DECEL_STEP_S} s step")
 
     @classmethod
     def with_overrides(cls, overrides: dict[str, Any] | Iterable[str] | None) -> Rules:
@@ -149,18 +151,18 @@ class Rules:
             for item in overrides:
                 name, sep, value = str(item).partition("=")
                 if not sep or not name.strip():
-                    raise ReferenceError(f"--set-constant {item!r}: expected NAME=VALUE")
+                    raise ReferenceDataError(f"--set-constant {item!r}: expected NAME=VALUE")
                 pairs[name.strip()] = value.strip()
         fields = {f.name: f for f in dataclasses.fields(cls)}
         values: dict[str, Any] = {}
         for name, value in pairs.items():
             if name not in fields:
-                raise ReferenceError(f"unknown constant {name!r}; constants: {', '.join(fields)}")
+                raise ReferenceDataError(f"unknown constant {name!r}; constants: {', '.join(fields)}")
             kind = int if fields[name].type in ("int", int) else float
             try:
                 values[name] = kind(value) if not isinstance(value, kind) or isinstance(value, bool) else value
             except (TypeError, ValueError):
-                raise ReferenceError(f"constant {name}: {value!r} is not a{'n int' if kind is int else ' number'}") from None
+                raise ReferenceDataError(f"constant {name}: {value!r} is not a{'n int' if kind is int else ' number'}") from None
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:
@@ -468,7 +470,7 @@ def compute_reference(root: str | os.PathLike, source: str, constants: Rules | d
     the source met (a sample without LIDAR_TOP, ...) are listed there too.
     """
     if source not in DATASETS:
-        raise ReferenceError(f"no reference rules for source {source!r}; choose one of {', '.join(DATASETS)}")
+        raise ReferenceDataError(f"no reference rules for source {source!r}; choose one of {', '.join(DATASETS)}")
     rules = constants if isinstance(constants, Rules) else Rules.with_overrides(constants)
     if source == "bench2drive":
         source_options = {**source_options, "read_anno": True}
@@ -522,61 +524,61 @@ def write_reference(table: pa.Table, path: str | os.PathLike) -> Path:
 def load_reference(path: str | os.PathLike) -> pa.Table:
     """A reference written by :func:`write_reference` / ``realad reference --out`` (or its stdout saved).
 
-    Returns the table in :data:`SCHEMA` with its metadata; :class:`ReferenceError` names the file and
+    Returns the table in :data:`SCHEMA` with its metadata; :class:`ReferenceDataError` names the file and
     line (or column) when it is not a reference.
     """
     import pyarrow.parquet as pq
 
     path = Path(path)
     if not path.is_file():
-        raise ReferenceError(f"{path}: no such reference file")
+        raise ReferenceDataError(f"{path}: no such reference file")
     kind = file_kind(path)
     if kind == "parquet":
         try:
             table = pq.read_table(path)
         except (OSError, pa.ArrowException) as exc:
-            raise ReferenceError(f"{path}: not a readable Parquet file ({exc})") from None
+            raise ReferenceDataError(f"{path}: not a readable Parquet file ({exc})") from None
         missing = [n for n in ("key", "dataset", *schemas.CATEGORIES) if n not in table.column_names]
         if missing:
-            raise ReferenceError(f"{path}: not a reference (no column {', '.join(missing)})")
+            raise ReferenceDataError(f"{path}: not a reference (no column {', '.join(missing)})")
         info = reference_info(table)
         table = table.select([n for n in SCHEMA.names if n in table.column_names])
         try:
             table = table.cast(pa.schema([SCHEMA.field(n) for n in table.column_names]))
         except (pa.ArrowException, ValueError) as exc:
-            raise ReferenceError(f"{path}: columns of unexpected types ({exc})") from None
+            raise ReferenceDataError(f"{path}: columns of unexpected types ({exc})") from None
     else:
         info, rows = {}, []
 
         with open(path, encoding="utf-8") as f:
-            for n, obj in json_objects(f, path, ReferenceError):
+            for n, obj in json_objects(f, path, ReferenceDataError):
                 if HEADER_KEY in obj and "key" not in obj:
                     info = obj[HEADER_KEY] if isinstance(obj[HEADER_KEY], dict) else {}
                     continue
                 if not isinstance(obj.get("key"), str) or not isinstance(obj.get("dataset"), str):
-                    raise ReferenceError(f"{path}: line {n}: a frame needs string 'key' and 'dataset' fields")
+                    raise ReferenceDataError(f"{path}: line {n}: a frame needs string 'key' and 'dataset' fields")
                 rows.append({name: obj.get(name) for name in SCHEMA.names})
         try:
             table = pa.Table.from_pylist(rows, schema=SCHEMA) if rows else SCHEMA.empty_table()
         except (pa.ArrowException, TypeError, ValueError) as exc:
-            raise ReferenceError(f"{path}: values of unexpected types ({exc})") from None
+            raise ReferenceDataError(f"{path}: values of unexpected types ({exc})") from None
     for cat in schemas.CATEGORIES:
         if cat not in table.column_names:
             continue
         bad = set(v for v in table.column(cat).to_pylist() if v is not None) - set(schemas.OPTIONS[cat])
         if bad:
-            raise ReferenceError(f"{path}: column {cat} holds non-canonical option(s) {', '.join(sorted(bad))}")
+            raise ReferenceDataError(f"{path}: column {cat} holds non-canonical option(s) {', '.join(sorted(bad))}")
     return table.replace_schema_metadata({METADATA_KEY: json.dumps(info).encode()})
 
 
 def file_kind(path: Path) -> str:
-    """``parquet`` or ``jsonl``, by the name of a reference file; ReferenceError for any other name."""
+    """``parquet`` or ``jsonl``, by the name of a reference file; ReferenceDataError for any other name."""
     name = path.name.lower()
     if name.endswith(".parquet"):
         return "parquet"
     if name.endswith(".jsonl") or name.endswith(".json"):
         return "jsonl"
-    raise ReferenceError(f"{path}: a reference file must end in .parquet or .jsonl")
+    raise ReferenceDataError(f"{path}: a reference file must end in .parquet or .jsonl")
 
 
 def summary_counts(table: pa.Table) -> dict[str, dict[str, int]]:

@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from schemas.commands import CATEGORIES, ONEHOT_SIZE, OPTIONS, PROB_SIZE
+from schemas.errors import SchemaError
 
 #: Bump when a column is added, removed or changes meaning. Readers refuse newer versions.
 SCHEMA_VERSION = 1
@@ -97,7 +98,7 @@ COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
 def annotation_schema(embedding_dim: int, encoder_id: str | None = None) -> pa.Schema:
     """The Arrow schema of an annotation row for embeddings of size ``embedding_dim``."""
     if not isinstance(embedding_dim, (int, np.integer)) or embedding_dim <= 0:
-        raise ValueError(f"embedding_dim must be a positive int, got {embedding_dim!r}")
+        raise SchemaError(f"embedding_dim must be a positive int, got {embedding_dim!r}")
     meta = {META_SCHEMA_VERSION: str(SCHEMA_VERSION).encode(), META_EMBEDDING_DIM: str(int(embedding_dim)).encode()}
     if encoder_id is not None:
         meta[META_ENCODER_ID] = encoder_id.encode()
@@ -112,7 +113,7 @@ def schema_embedding_dim(schema: pa.Schema) -> int:
     t = schema.field("strategy_embedding").type
     if pa.types.is_fixed_size_list(t):
         return t.list_size
-    raise ValueError("schema records no embedding size")
+    raise SchemaError("schema records no embedding size")
 
 
 #: The columns that identify an annotation set (the store's manifest keeps them per set id).
@@ -168,7 +169,7 @@ def _fixed_list(values: list, dim: int, dtype, name: str) -> pa.Array:
             continue
         arr = np.asarray(v, dtype=dtype).reshape(-1)
         if arr.shape[0] != dim:
-            raise ValueError(f"column {name!r}, row {i}: expected {dim} values, got {arr.shape[0]}")
+            raise SchemaError(f"column {name!r}, row {i}: expected {dim} values, got {arr.shape[0]}")
         flat[i] = arr
     child = pa.array(flat.reshape(-1), type=pa.from_numpy_dtype(np.dtype(dtype)))
     return pa.FixedSizeListArray.from_arrays(child, dim, mask=pa.array(mask) if mask.any() else None)
@@ -186,7 +187,7 @@ def rows_to_table(rows: Iterable[Mapping[str, Any]], embedding_dim: int, encoder
     for i, r in enumerate(rows):
         extra = set(r) - known
         if extra:
-            raise ValueError(f"row {i}: unknown column(s) {sorted(extra)}")
+            raise SchemaError(f"row {i}: unknown column(s) {sorted(extra)}")
     arrays = []
     now = _dt.datetime.now(_dt.timezone.utc)
     for field in schema:
@@ -199,7 +200,7 @@ def rows_to_table(rows: Iterable[Mapping[str, Any]], embedding_dim: int, encoder
         else:
             missing = [i for i, r in enumerate(rows) if r.get(name) is None]
             if missing:
-                raise ValueError(f"column {name!r} is required; missing in row(s) {missing[:5]}")
+                raise SchemaError(f"column {name!r} is required; missing in row(s) {missing[:5]}")
             vals = [r[name] for r in rows]
         t = field.type
         if pa.types.is_fixed_size_list(t):
@@ -208,7 +209,7 @@ def rows_to_table(rows: Iterable[Mapping[str, Any]], embedding_dim: int, encoder
             try:
                 arrays.append(pa.array(vals, type=t))
             except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError) as exc:
-                raise ValueError(f"column {name!r}: {exc}") from exc
+                raise SchemaError(f"column {name!r}: {exc}") from exc
     return pa.Table.from_arrays(arrays, schema=schema)
 
 

@@ -15,6 +15,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from schemas.errors import SchemaError
+
 CATEGORIES: tuple[str, ...] = ("direction", "lane", "speed", "emergency")
 
 OPTIONS: dict[str, tuple[str, ...]] = {
@@ -86,13 +88,13 @@ def choices_from_onehot(vec) -> dict[str, str]:
     """Inverse of :func:`onehot`; raises ``ValueError`` unless each category has exactly one hot slot."""
     arr = np.asarray(vec).reshape(-1)
     if arr.shape[0] != ONEHOT_SIZE:
-        raise ValueError(f"one-hot must have {ONEHOT_SIZE} slots, got {arr.shape[0]}")
+        raise SchemaError(f"one-hot must have {ONEHOT_SIZE} slots, got {arr.shape[0]}")
     out = {}
     for cat in CATEGORIES:
         seg = arr[_OFFSETS[cat] : _OFFSETS[cat] + len(OPTIONS[cat])]
         hot = np.flatnonzero(seg)
         if len(hot) != 1 or seg[hot[0]] != 1:
-            raise ValueError(f"category {cat!r} must have exactly one hot slot, got {seg.tolist()}")
+            raise SchemaError(f"category {cat!r} must have exactly one hot slot, got {seg.tolist()}")
         out[cat] = OPTIONS[cat][int(hot[0])]
     return out
 

@@ -14,4 +14,9 @@ class RealadError(Exception):
     """A check of ours refused: the message says what and where, in one line."""
 
 
-__all__ = ["RealadError"]
+class SchemaError(RealadError, ValueError):
+    """Rows, a one-hot vector or a schema that do not fit the data contract (the message names the
+    column, row or slot)."""
+
+
+__all__ = ["RealadError", "SchemaError"]

@@ -41,7 +41,7 @@ import pyarrow.compute as pc
 import torch
 from torch.utils.data import Dataset
 
-from store.errors import MissingKeysError
+from store.errors import BadArgumentError, MissingKeysError
 from store.reader import DEFAULT_LOOKUP_COLUMNS, MISSING_POLICIES, open_store
 
 DEFAULT_COLUMNS = DEFAULT_LOOKUP_COLUMNS  # what items carry unless asked otherwise: the store's default
@@ -60,7 +60,7 @@ FIELDS: dict[str, Any] = {
 
 def _check_policy(missing: str) -> None:
     if missing not in MISSING_POLICIES:
-        raise ValueError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
+        raise BadArgumentError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
 
 
 def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *, annotation_set: str | None = None,
@@ -77,7 +77,7 @@ def load_annotation_arrays(store_path: str | os.PathLike, keys: Sequence[str], *
     _check_policy(missing)
     unknown = [c for c in columns if c not in FIELDS]
     if unknown:
-        raise ValueError(f"unknown annotation field(s) {unknown}; available: {list(FIELDS)}")
+        raise BadArgumentError(f"unknown annotation field(s) {unknown}; available: {list(FIELDS)}")
     with open_store(store_path) as store:
         looked = store.lookup(list(keys), columns=list(columns), missing=missing, annotation_set=annotation_set,
                               where=where)
@@ -205,7 +205,7 @@ class WithAnnotations(Dataset):
                  where: str | None = None) -> None:
         if isinstance(key_fn, str):
             if key_fn not in INFO_KEYS:
-                raise ValueError(f"key_fn must be a callable or one of {sorted(INFO_KEYS)}, got {key_fn!r}")
+                raise BadArgumentError(f"key_fn must be a callable or one of {sorted(INFO_KEYS)}, got {key_fn!r}")
             infos = getattr(base, "data_infos", None)
             if infos is None:
                 raise TypeError(f"key_fn={key_fn!r} reads base.data_infos, which {type(base).__name__} lacks")

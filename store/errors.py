@@ -34,6 +34,11 @@ class PredicateError(StoreError, ValueError):
     reason and the columns the predicate may use."""
 
 
+class BadArgumentError(StoreError, ValueError):
+    """A store call given a value it cannot take (``k < 1``, an empty search text, a zero query vector,
+    an unknown column or policy); the message names the argument."""
+
+
 class EncoderUnavailableError(StoreError):
     """``embed()`` / search needs the store's text encoder and it cannot be found or loaded here."""
 

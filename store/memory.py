@@ -47,8 +47,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from schemas.errors import RealadError
 from store.atomic import atomic_write_bytes, atomic_write_parquet
+from store.errors import StoreError
 from store.manifest import FEATURES_DIR, FEATURES_FORMAT, FEATURES_MANIFEST_VERSION, locked
 from store.reader import open_store
 from store.vectors import exact_topk, normalise_rows
@@ -66,13 +66,26 @@ ROWS_PER_ROW_GROUP = 65536
 _FEATURE_SET_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 
-class FeatureDimError(RealadError, ValueError):
+class FeatureError(StoreError, ValueError):
+    """Features or a feature set the memory buffer cannot take or read (the message names the row, key
+    or file)."""
+
+
+class FeatureDimError(FeatureError):
     """Feature vectors whose size differs from the feature set's recorded size."""
+
+
+class FeatureSetNotFoundError(FeatureError, FileNotFoundError):
+    """No feature set of that name in the store (``add_features`` writes one)."""
+
+
+class FaissUnavailable(StoreError, ImportError):
+    """``index='faiss-*'`` without the optional ``faiss`` extra installed."""
 
 
 def _feature_dir(store_path: str | os.PathLike, feature_set: str) -> Path:
     if not isinstance(feature_set, str) or not _FEATURE_SET_RE.match(feature_set):
-        raise ValueError(f"feature_set must match {_FEATURE_SET_RE.pattern} (a folder name), got {feature_set!r}")
+        raise FeatureError(f"feature_set must match {_FEATURE_SET_RE.pattern} (a folder name), got {feature_set!r}")
     return Path(store_path) / FEATURES_DIR / feature_set
 
 
@@ -83,14 +96,14 @@ def _read_manifest(folder: Path) -> dict | None:
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        raise FeatureError(f"{path}: not valid JSON ({exc})") from exc
     if manifest.get("format") == OLD_MANIFEST_FORMAT:  # the tag style before manifest_version
         manifest = dict(manifest, format=FEATURES_FORMAT, manifest_version=1)
     if manifest.get("format") != FEATURES_FORMAT:
-        raise ValueError(f"{path}: unknown format {manifest.get('format')!r}, expected {FEATURES_FORMAT!r}")
+        raise FeatureError(f"{path}: unknown format {manifest.get('format')!r}, expected {FEATURES_FORMAT!r}")
     version = manifest.get("manifest_version")
     if not isinstance(version, int) or version > FEATURES_MANIFEST_VERSION:
-        raise ValueError(f"{path}: manifest_version {version!r}: written by a newer version of realad-annotate "
+        raise FeatureError(f"{path}: manifest_version {version!r}: written by a newer version of realad-annotate "
                          f"(this one reads <= {FEATURES_MANIFEST_VERSION}); upgrade it to read this feature set")
     return manifest
 
@@ -101,7 +114,7 @@ def _check_features(keys: Sequence[str], features: np.ndarray, dim: int | None) 
     if arr.ndim != 2:
         raise FeatureDimError(f"features must be a 2-D array (N, F), got shape {arr.shape}")
     if len(keys) != arr.shape[0]:
-        raise ValueError(f"{len(keys)} keys but {arr.shape[0]} feature rows")
+        raise FeatureError(f"{len(keys)} keys but {arr.shape[0]} feature rows")
     if dim is not None and arr.shape[1] != dim:
         raise FeatureDimError(f"features have {arr.shape[1]} columns but this feature set stores {dim}-d vectors")
     if arr.shape[1] == 0:
@@ -109,18 +122,18 @@ def _check_features(keys: Sequence[str], features: np.ndarray, dim: int | None) 
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
-        raise ValueError(f"feature rows with NaN/inf at {np.flatnonzero(bad)[:5].tolist()} (keys {[keys[i] for i in np.flatnonzero(bad)[:5]]})")
+        raise FeatureError(f"feature rows with NaN/inf at {np.flatnonzero(bad)[:5].tolist()} (keys {[keys[i] for i in np.flatnonzero(bad)[:5]]})")
     zero = ~(arr != 0).any(axis=1)
     if zero.any():
-        raise ValueError(f"all-zero feature rows at {np.flatnonzero(zero)[:5].tolist()} (keys {[keys[i] for i in np.flatnonzero(zero)[:5]]}): "
+        raise FeatureError(f"all-zero feature rows at {np.flatnonzero(zero)[:5].tolist()} (keys {[keys[i] for i in np.flatnonzero(zero)[:5]]}): "
                          "a zero vector has no cosine similarity")
     for i, k in enumerate(keys):
         if not isinstance(k, str) or not k:
-            raise ValueError(f"key {i} must be a non-empty str, got {k!r}")
+            raise FeatureError(f"key {i} must be a non-empty str, got {k!r}")
     if len(set(keys)) != len(keys):
         seen: set[str] = set()
         dup = next(k for k in keys if k in seen or seen.add(k))  # type: ignore[func-returns-value]
-        raise ValueError(f"duplicate key {dup!r} in one add_features call")
+        raise FeatureError(f"duplicate key {dup!r} in one add_features call")
     return arr
 
 
@@ -162,7 +175,7 @@ def _read_parts(folder: Path, parts: list[dict], dim: int) -> tuple[pa.Array, np
         try:
             table = pq.read_table(path)  # row groups decode in parallel
         except (OSError, pa.ArrowInvalid) as exc:
-            raise ValueError(f"{path}: unreadable feature part ({exc})") from exc
+            raise FeatureError(f"{path}: unreadable feature part ({exc})") from exc
         ftype = table.schema.field("features").type
         if not pa.types.is_fixed_size_list(ftype) or ftype.list_size != dim:
             raise FeatureDimError(f"{path}: holds features of type {ftype}, the manifest says {dim}-d vectors")
@@ -186,7 +199,7 @@ def load_features(store_path: str | os.PathLike, feature_set: str = "default") -
     folder = _feature_dir(store_path, feature_set)
     manifest = _read_manifest(folder)
     if manifest is None:
-        raise FileNotFoundError(f"{folder}: no feature set {feature_set!r} (add_features writes one)")
+        raise FeatureSetNotFoundError(f"{folder}: no feature set {feature_set!r} (add_features writes one)")
     keys, feats = _read_parts(folder, manifest["parts"], int(manifest["dim"]))
     pa.default_memory_pool().release_unused()  # decoded Parquet pages, else kept resident by the pool
     if pc.count_distinct(keys).as_py() != len(keys):
@@ -222,7 +235,7 @@ class MemoryBuffer:
                  feature_set: str, index: str = "exact", unannotated: Sequence[str] = (),
                  index_options: dict | None = None) -> None:
         if index not in INDEXES:
-            raise ValueError(f"index must be one of {INDEXES}, got {index!r}")
+            raise FeatureError(f"index must be one of {INDEXES}, got {index!r}")
         self.keys = keys
         self.matrix = matrix
         self.annotations = annotations
@@ -240,7 +253,7 @@ class MemoryBuffer:
         ``index_options`` go to the faiss index (``hnsw_m``, ``ef_search``, ``nlist``, ``nprobe``).
         """
         if index not in INDEXES:
-            raise ValueError(f"index must be one of {INDEXES}, got {index!r}")
+            raise FeatureError(f"index must be one of {INDEXES}, got {index!r}")
         keys, feats = load_features(store_path, feature_set)
         with open_store(store_path) as store:
             looked = store.lookup(keys.tolist(), columns=list(columns), missing="mask", annotation_set=annotation_set)
@@ -275,9 +288,9 @@ class MemoryBuffer:
     def search(self, features: np.ndarray, k: int = 1, *, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Rows (B, k) and cosine similarities (B, k) of the k nearest stored frames."""
         if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
+            raise FeatureError(f"k must be >= 1, got {k}")
         if len(self) == 0:
-            raise ValueError(f"memory buffer {self.feature_set!r} holds no annotated frames")
+            raise FeatureError(f"memory buffer {self.feature_set!r} holds no annotated frames")
         q = self._queries(features)
         if self._faiss_index is None or exact:
             return exact_topk(self.matrix, q, k)
@@ -316,7 +329,7 @@ def _build_faiss(kind: str, matrix: np.ndarray, *, hnsw_m: int = 32, ef_search: 
     try:
         import faiss
     except ImportError as exc:
-        raise ImportError(f"index={kind!r} needs faiss: pip install 'realad-annotate[faiss]' (or use index='exact')") from exc
+        raise FaissUnavailable(f"index={kind!r} needs faiss: pip install 'realad-annotate[faiss]' (or use index='exact')") from exc
     n, dim = matrix.shape
     if kind == "faiss-flat":
         idx = faiss.IndexFlatIP(dim)

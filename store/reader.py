@@ -29,7 +29,14 @@ from store import sidecar
 from store.arrays import fill
 from store.confine import check_statements, confine, connect
 from store.embedfn import StoreEncoder, uses_embed
-from store.errors import AnnotationSetError, MissingKeysError, PredicateError, StoreError, require_utf8
+from store.errors import (
+    AnnotationSetError,
+    BadArgumentError,
+    MissingKeysError,
+    PredicateError,
+    StoreError,
+    require_utf8,
+)
 from store.keyindex import KeyIndex
 from store.manifest import MANIFEST_NAME, Manifest, not_a_folder
 from store.references import VIEW as REFERENCE_VIEW
@@ -477,11 +484,11 @@ class Store:
         gather; a predicate DuckDB cannot run raises :class:`store.errors.PredicateError`.
         """
         if missing not in MISSING_POLICIES:
-            raise ValueError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
+            raise BadArgumentError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
         columns = list(DEFAULT_LOOKUP_COLUMNS if columns is None else columns)
         unknown = [c for c in columns if c not in LOOKUP_COLUMNS]
         if unknown:
-            raise ValueError(f"lookup cannot return {unknown}; it returns {list(LOOKUP_COLUMNS)}")
+            raise BadArgumentError(f"lookup cannot return {unknown}; it returns {list(LOOKUP_COLUMNS)}")
         if isinstance(keys, str):
             raise TypeError("keys must be a sequence of keys, not one string")
         keys = list(keys) if not isinstance(keys, list) else keys
@@ -599,10 +606,10 @@ class Store:
         embeddings; later ones cost one matrix-vector product.
         """
         if not isinstance(text, str) or not text.strip():
-            raise ValueError(f"search text must be a non-empty string, got {text!r}")
+            raise BadArgumentError(f"search text must be a non-empty string, got {text!r}")
         require_utf8(text, "the search text")
         if not isinstance(k, int) or k < 1:
-            raise ValueError(f"k must be a positive integer, got {k!r}")
+            raise BadArgumentError(f"k must be a positive integer, got {k!r}")
         sid = self.resolve_set(annotation_set)
         names = ["rank", "key", "similarity", "strategy_text", *CATEGORIES, "command_valid", "annotation_set"]
         if sid is None:

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from store.errors import BadArgumentError
+
 #: Upper bound of the (batch x rows) float32 score block held at once by exact search.
 SCORE_BLOCK_BYTES = 64 << 20
 
 
 def normalise_rows(x: np.ndarray, what: str = "query") -> np.ndarray:
-    """Rows of ``x`` scaled to unit L2 norm (float32); a zero row raises ``ValueError`` naming it."""
+    """Rows of ``x`` scaled to unit L2 norm (float32); a zero row raises :class:`BadArgumentError` naming it."""
     x = np.asarray(x, dtype=np.float32)
     norms = np.linalg.norm(x, axis=1, keepdims=True)
     zero = ~(norms[:, 0] > 0) | ~np.isfinite(norms[:, 0])
     if zero.any():
-        raise ValueError(f"{what} row(s) {np.flatnonzero(zero)[:5].tolist()} are zero or non-finite: no cosine similarity")
+        raise BadArgumentError(f"{what} row(s) {np.flatnonzero(zero)[:5].tolist()} are zero or non-finite: no cosine similarity")
     return x / norms
 
 

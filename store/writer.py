@@ -28,7 +28,7 @@ from schemas import (
     schema_embedding_dim,
 )
 from store.atomic import atomic_write_parquet
-from store.errors import StoreError, StoreMismatchError
+from store.errors import BadArgumentError, StoreError, StoreMismatchError
 from store.manifest import SHARD_DIR, Manifest, locked, read_manifest, utc_now, write_manifest
 from store.sidecar import COLUMN as SIDECAR_COLUMN
 from store.sidecar import sidecar_file, write_sidecar
@@ -144,11 +144,11 @@ class StoreWriter:
     def __init__(self, root: str | os.PathLike, *, embedding_dim: int, encoder_id: str, run_id: str,
                  rows_per_row_group: int = 65536) -> None:
         if not _RUN_ID_RE.match(run_id or ""):
-            raise ValueError(f"run_id {run_id!r} must be 1-128 characters of letters, digits, '.', '_', '-'")
+            raise BadArgumentError(f"run_id {run_id!r} must be 1-128 characters of letters, digits, '.', '_', '-'")
         if int(embedding_dim) <= 0:
-            raise ValueError(f"embedding_dim must be positive, got {embedding_dim}")
+            raise BadArgumentError(f"embedding_dim must be positive, got {embedding_dim}")
         if rows_per_row_group <= 0:
-            raise ValueError(f"rows_per_row_group must be positive, got {rows_per_row_group}")
+            raise BadArgumentError(f"rows_per_row_group must be positive, got {rows_per_row_group}")
         self.root = Path(root)
         self.embedding_dim = int(embedding_dim)
         self.encoder_id = str(encoder_id)

@@ -21,7 +21,7 @@ from annotate.demo.nuscenes_layout import KEY_FRAME_INTERVAL_US, write_nuscenes_
 from annotate.reference import (
     ROAD_OPTIONS,
     SCHEMA,
-    ReferenceError,
+    ReferenceDataError,
     Rules,
     compute_reference,
     load_reference,
@@ -155,7 +155,7 @@ def test_constants_change_the_rules_and_are_recorded(tmp_path):
     for bad, msg in ((["nope=1"], "unknown constant 'nope'"), (["horizon_s"], "expected NAME=VALUE"),
                      (["horizon_s=fast"], "not a number"), (["direction_samples=2.5"], "not an int"),
                      (["hard_brake_mps2=-1"], "must be > 0"), (["horizon_s=nan"], "finite")):
-        with pytest.raises(ReferenceError, match=msg):
+        with pytest.raises(ReferenceDataError, match=msg):
             Rules.with_overrides(bad)
 
 
@@ -311,7 +311,7 @@ def test_load_reference_names_what_is_wrong(tmp_path):
     for name, msg in (("a.jsonl", "non-canonical option"), ("b.jsonl", r"b.jsonl: line 2: not valid JSON"),
                       ("c.parquet", "not a readable Parquet"), ("d.csv", "must end in .parquet or .jsonl"),
                       ("e.jsonl", "no such reference file")):
-        with pytest.raises(ReferenceError, match=msg):
+        with pytest.raises(ReferenceDataError, match=msg):
             load_reference(tmp_path / name)
 
 

@@ -10,20 +10,10 @@ import prompts as prompt_registry
 from annotate import engine
 from annotate.backends import BackendOptions
 from annotate.backends.openai import ServedOptions
-from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION
+from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION, cli_errors
 from annotate.cli.fields import field_help, option
-from annotate.config import AnnotateConfig, AnnotateError, RayOptions, parse_part
+from annotate.config import AnnotateConfig, AnnotateError, BackendStopped, RayOptions, parse_part
 from annotate.replay import replay_config
-
-
-def _user_errors() -> tuple[type[BaseException], ...]:
-    """Errors that mean "this run cannot go ahead as asked", our checks' refusals: reported in one
-    line, exit 2. A bare ValueError or OSError from a library is not one of them (a bug, or a failure
-    no check of ours names): it keeps its traceback and exits 1."""
-    from schemas.errors import RealadError
-
-    return (RealadError,)
-
 
 # `realad annotate`'s defaults and help texts come from the config dataclasses (annotate/cli/fields.py).
 _C, _B, _S, _R = AnnotateConfig, BackendOptions, ServedOptions, RayOptions
@@ -102,16 +92,13 @@ def prompts_cmd(
     show: str | None = typer.Option(None, "--show", help="Print the full text of this prompt id."),
 ) -> None:
     """List the prompts that can be selected by id, with their sha256."""
-    try:
+    with cli_errors():
         if show:
             p = prompt_registry.load_prompt(show, prompt_dir or ())
             typer.echo(p.text)
             return
         for p in prompt_registry.list_prompts(prompt_dir or ()).values():
             typer.echo(json.dumps({"id": p.id, "sha256": p.sha256, "path": str(p.path)}))
-    except prompt_registry.PromptError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
 
 
 def annotate_cmd(
@@ -174,20 +161,18 @@ def annotate_cmd(
     --part i/N (alias --shard) annotates one machine's part of the keys; a store shard is one of its Parquet files.
     """
     params = {name: value for name, value in ctx.params.items()}
-    try:
+    with cli_errors():
         if from_run:
             values = _field_values(params)
             overrides = {field: values[field] for name, field in ANNOTATE_FIELDS.items() if _given(ctx, name)}
             cfg, provenance = replay_config(from_run, overrides, progress=not quiet)
         else:
             cfg, provenance = AnnotateConfig(**_fresh_config(ctx, params), progress=not quiet), None
-        summary = engine.run_annotate(cfg, provenance=provenance)  # looked up here: tests replace it
-    except engine.BackendStopped as exc:  # started, then every server went down: finished frames are committed
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
-    except _user_errors() as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+        try:
+            summary = engine.run_annotate(cfg, provenance=provenance)  # looked up here: tests replace it
+        except BackendStopped as exc:  # started, then every server went down: finished frames are committed
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
     if json_summary:
         typer.echo(json.dumps(asdict(summary), default=str))
     else:

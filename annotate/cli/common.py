@@ -1,5 +1,5 @@
 """What every ``realad`` command module shares: the common options, opening a store for a command,
-table / CSV formatting, writing a command's output, and the error handling of the store commands.
+table / CSV formatting, writing a command's output, and the one error policy (:func:`cli_errors`).
 
 Each command module (:mod:`annotate.cli.annotate`, :mod:`annotate.cli.store`, ...) imports its
 shared pieces from here and from nowhere else, so no command module imports another.
@@ -13,16 +13,33 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import duckdb
 import pyarrow as pa
 import typer
 
 from annotate import reference as ref_module
 from annotate.sources import SOURCES
-from store.errors import StoreError
+from schemas.errors import RealadError
 from store.jsonout import dumps, to_plain
 from store.outputs import write_output_text
 from store.reader import Store, open_store
+
+# -- errors ---------------------------------------------------------------------------------------
+
+
+class UsageError(RealadError, ValueError):
+    """Flags that do not go together, or a value no check accepts (``--format xml``, ``--frames 0``)."""
+
+
+@contextlib.contextmanager
+def cli_errors() -> Iterator[None]:
+    """The error policy of every ``realad`` command: a refusal of ours (:class:`RealadError`) is one line
+    ``error: ...`` on stderr and exit code 2; anything else is a bug and keeps its traceback (exit 1)."""
+    try:
+        yield
+    except RealadError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
 
 # -- options shared by several commands -----------------------------------------------------------
 
@@ -44,23 +61,19 @@ def options_from_flags(version: str | None, split: str | None, read_anno: bool) 
     return {k: v for k, v in given if v is not None}
 
 
-#: The datasets whose recorded motion gives a reference (``--reference-root ROOT --source S``).
-REFERENCE_SOURCES = ("nuscenes", "bench2drive")
-
-
 def reference_table(reference: str | None, root: str | None, source: str | None, version: str | None,
                     split: str | None) -> tuple[pa.Table, dict]:
     """The reference of ``realad eval`` and ``realad report`` (``--reference FILE`` or ``--reference-root ROOT
     --source S``): its table and what describes it in the report (where it came from, its rules)."""
     if reference is not None:
         if root is not None or source is not None or version is not None or split is not None:
-            raise ValueError("--reference FILE takes no --reference-root / --source / --version / --split "
+            raise UsageError("--reference FILE takes no --reference-root / --source / --version / --split "
                              "(they say how to compute a reference, the file already is one)")
         table = ref_module.load_reference(reference)
         where = {"path": str(Path(reference).resolve())}
     else:
-        if source not in REFERENCE_SOURCES:
-            raise ValueError(f"--reference-root needs --source {' or '.join(REFERENCE_SOURCES)}"
+        if source not in ref_module.DATASETS:
+            raise UsageError(f"--reference-root needs --source {' or '.join(ref_module.DATASETS)}"
                              + (f", not {source!r}" if source else ""))
         table = ref_module.compute_reference(root, source, **options_from_flags(version, split, False))
         where = {"root": str(Path(root).resolve())}
@@ -70,19 +83,6 @@ def reference_table(reference: str | None, root: str | None, source: str | None,
         typer.echo(f"note: the reference skipped {len(problems)} record(s) of the dataset, e.g. {problems[0]}", err=True)
     return table, {**where, **{k: info[k] for k in ("source_options", "rules") if k in info},
                    "problems": len(problems)}
-
-
-# -- errors ---------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def cli_errors() -> Iterator[None]:
-    """Turn expected failures into ``error: ...`` on stderr and exit code 2."""
-    try:
-        yield
-    except (StoreError, ValueError, OSError, duckdb.Error, pa.ArrowException) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
 
 
 # -- stores, tables, output -----------------------------------------------------------------------

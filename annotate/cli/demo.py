@@ -3,9 +3,8 @@ from __future__ import annotations
 
 import typer
 
-from annotate.backends import BackendError
+from annotate.cli.common import cli_errors
 from annotate.demo.run import run_demo
-from annotate.engine import AnnotateError
 
 
 def register(app: typer.Typer) -> None:
@@ -18,8 +17,5 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Annotate generated driving scenes with the bundled demo model, end to end, offline."""
-        try:
+        with cli_errors():
             run_demo(out, frames, progress=not quiet, echo=typer.echo)
-        except (AnnotateError, BackendError, ValueError) as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)

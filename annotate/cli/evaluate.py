@@ -13,13 +13,11 @@ from pathlib import Path
 import pyarrow as pa
 import typer
 
-from annotate import reference as ref_module
-from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, reference_table
-from annotate.evaluate import EvalError, compare_sets, evaluate
-from annotate.evaluate_plots import PlotsUnavailable, write_plots
+from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, UsageError, cli_errors, reference_table
+from annotate.evaluate import compare_sets, evaluate
+from annotate.evaluate_plots import write_plots
 from annotate.review import read_reviews, score_reviews
-from annotate.sources import SourceError
-from store import StoreError, open_store
+from store import open_store
 from store.outputs import check_output, check_output_folder, write_output, write_output_text
 
 
@@ -38,10 +36,10 @@ def write_disagreements(table: pa.Table, path: str) -> None:
 
 
 def disagreements_suffix(path: str) -> str:
-    """The --disagreements file's format by its suffix, or one ValueError naming the ones there are."""
+    """The --disagreements file's format by its suffix, or one UsageError naming the ones there are."""
     suffix = Path(path).suffix.lower()
     if suffix not in (".parquet", ".jsonl", ".csv"):
-        raise ValueError(f"--disagreements {path}: the file must end in .jsonl, .csv or .parquet")
+        raise UsageError(f"--disagreements {path}: the file must end in .jsonl, .csv or .parquet")
     return suffix
 
 
@@ -98,18 +96,17 @@ def register(app: typer.Typer) -> None:
         the share of each field reviewers judged right (95% Wilson interval), what they corrected, how often
         they sided with the annotation against the reference, and their agreement (Cohen's kappa).
         """
-        errors = (EvalError, ref_module.ReferenceError, StoreError, SourceError, PlotsUnavailable, ValueError, OSError)
-        try:
+        with cli_errors():
             given = [name for name, v in (("--reference", reference), ("--reference-root", reference_root),
                                           ("--against-set", against_set)) if v is not None]
             if len(given) > 1:
-                raise ValueError("give one of --reference FILE, --reference-root ROOT --source S, or --set A "
+                raise UsageError("give one of --reference FILE, --reference-root ROOT --source S, or --set A "
                                  f"--against-set B (got {' and '.join(given)}); none: the store's own reference")
             if against_set is not None and set_id is None:
-                raise ValueError("--against-set B needs --set A: the set whose annotations are compared with B's")
+                raise UsageError("--against-set B needs --set A: the set whose annotations are compared with B's")
             if human:
                 if against_set is not None or plots or disagreements or category or set_id is not None:
-                    raise ValueError("--human FILE scores review files; it takes a --reference or --reference-root "
+                    raise UsageError("--human FILE scores review files; it takes a --reference or --reference-root "
                                      "and --json, not --set / --against-set / --category / --plots / --disagreements")
                 typer.echo(_human(store, human, skip_bad, given and (reference, reference_root, source, version, split),
                                   as_json))
@@ -135,7 +132,4 @@ def register(app: typer.Typer) -> None:
             if disagreements:
                 write_disagreements(report.all_disagreements(), disagreements)
                 typer.echo(f"wrote {disagreements}", err=True)
-        except errors as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
         typer.echo(json.dumps(report.to_dict()) if as_json else report.to_text())

@@ -8,8 +8,15 @@ import sys
 
 import typer
 
-from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION, options_from_flags
-from annotate.sources import SourceError, open_source
+from annotate.cli.common import (
+    READ_ANNO_OPTION,
+    SOURCE_OPTION,
+    SPLIT_OPTION,
+    VERSION_OPTION,
+    cli_errors,
+    options_from_flags,
+)
+from annotate.sources import open_source
 
 
 def register(app: typer.Typer) -> None:
@@ -30,13 +37,11 @@ def register(app: typer.Typer) -> None:
         Exit status 2 when the source cannot be opened or read.
         """
         try:
-            src = open_source(source, root, **options_from_flags(version, split, read_anno))
-            for frame in itertools.islice(src.frames(), limit):
-                typer.echo(json.dumps({"key": frame.key, "image_path": frame.image_path, "source": frame.source,
-                                       "meta": frame.meta}, default=str))
-        except SourceError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
+            with cli_errors():
+                src = open_source(source, root, **options_from_flags(version, split, read_anno))
+                for frame in itertools.islice(src.frames(), limit):
+                    typer.echo(json.dumps({"key": frame.key, "image_path": frame.image_path, "source": frame.source,
+                                           "meta": frame.meta}, default=str))
         except BrokenPipeError:  # `realad frames ... | head`: the reader has seen enough
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit flush
             return

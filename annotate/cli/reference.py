@@ -10,9 +10,8 @@ from pathlib import Path
 import typer
 
 from annotate import reference as ref
-from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, options_from_flags
-from annotate.sources import SourceError
-from store.outputs import OutputPathError, check_output
+from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, cli_errors, options_from_flags
+from store.outputs import check_output
 
 #: Problems printed on stderr; the output's header / metadata lists them all.
 SHOWN_PROBLEMS = 10
@@ -41,7 +40,7 @@ def register(app: typer.Typer) -> None:
         and its options. Problems (samples without LIDAR_TOP, ...) go to stderr. Exit status 2 when the
         source cannot be read or an option is refused, 1 when the dataset has no frame.
         """
-        try:
+        with cli_errors():
             rules = ref.Rules.with_overrides(set_constant)
             if constants:
                 docs = _constant_docs(ref.Rules)
@@ -51,9 +50,6 @@ def register(app: typer.Typer) -> None:
             if out is not None:
                 _check_out(Path(out), ref)
             table = ref.compute_reference(root, source, rules, **options_from_flags(version, split, False))
-        except (SourceError, ref.ReferenceError, OutputPathError) as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
         info = ref.reference_info(table)
         problems = info.get("problems", [])
         for problem in problems[:SHOWN_PROBLEMS]:
@@ -69,11 +65,8 @@ def register(app: typer.Typer) -> None:
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
                 return
         else:
-            try:
+            with cli_errors():
                 ref.write_reference(table, out)
-            except OutputPathError as exc:
-                typer.echo(f"error: {exc}", err=True)
-                raise typer.Exit(2)
             typer.echo(f"{table.num_rows} frames -> {out}", err=True)
         for cat, c in ref.summary_counts(table).items():
             typer.echo(f"  {cat:<9} " + ", ".join(f"{k} {v}" for k, v in c.items() if v), err=True)
@@ -87,13 +80,13 @@ def _check_out(path: Path, ref) -> None:
     """Refuse an --out that cannot be written before any table is read."""
     ref.file_kind(path)
     if path.is_dir():
-        raise ref.ReferenceError(f"--out {path} is a folder; give a file name ending in .parquet or .jsonl")
+        raise ref.ReferenceDataError(f"--out {path} is a folder; give a file name ending in .parquet or .jsonl")
     check_output(path, "--out")  # never inside a store folder
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
-        raise ref.ReferenceError(f"--out {path}: folder {parent} does not exist")
+        raise ref.ReferenceDataError(f"--out {path}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):
-        raise ref.ReferenceError(f"--out {path}: folder {parent} is not writable")
+        raise ref.ReferenceDataError(f"--out {path}: folder {parent} is not writable")
 
 
 def _constant_docs(cls) -> dict[str, str]:

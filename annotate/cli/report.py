@@ -7,7 +7,15 @@ from __future__ import annotations
 
 import typer
 
-from annotate.cli.common import SKIP_BAD, SPLIT_OPTION, VERSION_OPTION, cli_errors, open_for_command, reference_table
+from annotate.cli.common import (
+    SKIP_BAD,
+    SPLIT_OPTION,
+    VERSION_OPTION,
+    UsageError,
+    cli_errors,
+    open_for_command,
+    reference_table,
+)
 from annotate.report import DEFAULT_PAIRS, DEFAULT_SAMPLE, write_report
 from store.outputs import STDOUT, check_output
 
@@ -47,7 +55,7 @@ def register(app: typer.Typer) -> None:
             if reference is not None or reference_root is not None:
                 ref_table, ref_info = reference_table(reference, reference_root, source, version, split)
             elif source is not None or version is not None or split is not None:
-                raise ValueError("--source / --version / --split describe --reference-root; give it too")
+                raise UsageError("--source / --version / --split describe --reference-root; give it too")
             st = open_for_command(store, skip_bad)
             result = write_report(st, out, sets=set_ids, sample=sample, seed=seed, where=where, pairs=pairs, top=top,
                                   reference=ref_table, reference_info=ref_info, review=review)

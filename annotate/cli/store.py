@@ -12,7 +12,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import typer
 
-from annotate.cli.common import SKIP_BAD, cli_errors, emit, format_csv, format_table, open_for_command, plain
+from annotate.cli.common import (
+    SKIP_BAD,
+    UsageError,
+    cli_errors,
+    emit,
+    format_csv,
+    format_table,
+    open_for_command,
+    plain,
+)
 from schemas import CATEGORIES, annotation_schema
 from store.compaction import compact
 from store.jsonout import dumps, plain_rows
@@ -44,7 +53,7 @@ def register(app: typer.Typer) -> None:
         shards and writes no file (see --allow-files); --out is written by realad, never inside the store."""
         with cli_errors():
             if fmt not in ("table", "csv", "json"):
-                raise ValueError(f"--format must be table, csv or json, not {fmt!r}")
+                raise UsageError(f"--format must be table, csv or json, not {fmt!r}")
             if out:
                 check_output(out, "--out", [store])
             result = open_for_command(store, skip_bad, encoder=encoder, allow_files=allow_files).sql(sql)
@@ -95,7 +104,7 @@ def register(app: typer.Typer) -> None:
         """Export the current rows (newest per key and set) as JSON lines or one Parquet file."""
         with cli_errors():
             if fmt not in ("jsonl", "parquet"):
-                raise ValueError(f"--format must be jsonl or parquet, not {fmt!r}")
+                raise UsageError(f"--format must be jsonl or parquet, not {fmt!r}")
             check_output(out, "--out", [store])
             st = open_for_command(store, skip_bad)
             where, params = "", None

@@ -63,7 +63,7 @@ def agreement(choices: Sequence[dict | None], scene_list: Sequence[Scene]) -> di
     An invalid answer (``None``) counts as a disagreement in every category.
     """
     if len(choices) != len(scene_list):
-        raise ValueError(f"{len(choices)} answers for {len(scene_list)} scenes")
+        raise DemoError(f"{len(choices)} answers for {len(scene_list)} scenes")
     n = max(1, len(scene_list))
     return {
         cat: sum(1 for c, s in zip(choices, scene_list) if c is not None and c[cat] == s.commands[cat]) / n
@@ -108,7 +108,7 @@ class DemoError(RealadError, ValueError):
 def run_demo(out: str | Path, frames: int = 24, *, progress: bool = True, echo=print) -> dict:
     """Build the dataset, annotate it into ``out/store``, print what happened; returns the figures."""
     if frames < 1:
-        raise ValueError(f"--frames must be at least 1, got {frames}")
+        raise DemoError(f"--frames must be at least 1, got {frames}")
     out = Path(out).resolve()
     root, store_dir = out / "nuscenes", out / "store"
     marker = out / DEMO_MARKER

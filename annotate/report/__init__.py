@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from annotate.report.collect import collect_report
+from annotate.report.collect import ReportError, collect_report  # noqa: F401 - re-exported
 from annotate.report.data import DEFAULT_PAIRS, DEFAULT_SAMPLE, ReportResult
 from annotate.report.html import render
 from store.outputs import write_output
@@ -30,4 +30,4 @@ def write_report(st: Store, out: str | os.PathLike, **options: Any) -> ReportRes
                         len(data.review.rows) if data.review is not None else 0)
 
 
-__all__ = ["DEFAULT_PAIRS", "DEFAULT_SAMPLE", "ReportResult", "collect_report", "write_report"]
+__all__ = ["DEFAULT_PAIRS", "DEFAULT_SAMPLE", "ReportError", "ReportResult", "collect_report", "write_report"]
