@@ -17,6 +17,7 @@ from annotate import parse
 from annotate.backends import Backend, BackendError, BackendOptions, backend_class, get_backend
 from annotate.config import AnnotateConfig, AnnotateError
 from annotate.identity import model_identity
+from store.encoder import resolve_device
 
 
 def derive_seed(run_seed: int, key: str, prompt_sha256: str, attempt: int) -> int:
@@ -95,12 +96,7 @@ def check_backend(cfg: AnnotateConfig, backend) -> None:
 
 def encoder_device(cfg: AnnotateConfig) -> str:
     """The text encoder runs where the VLM runs (CUDA when asked for and present), else on the CPU."""
-    dev = str(cfg.backend_options.get("device") or BackendOptions.device)
-    if dev == "cpu":
-        return "cpu"
-    import torch
-
-    return dev if dev != "auto" and torch.cuda.is_available() else ("cuda" if torch.cuda.is_available() else "cpu")
+    return resolve_device(str(cfg.backend_options.get("device") or BackendOptions.device), strict=False)
 
 
 @dataclass

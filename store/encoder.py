@@ -24,6 +24,28 @@ class EncoderError(RealadError, RuntimeError):
     """The encoder cannot be found or loaded."""
 
 
+class DeviceError(RealadError, ValueError):
+    """A ``--device`` that names no device, or a CUDA device where no GPU is visible."""
+
+
+def resolve_device(device: str, *, strict: bool = True) -> str:
+    """The one reading of ``--device`` (the VLM's, the text encoder's, ``realad embed``'s): ``auto`` is
+    ``cuda`` when a GPU is visible, else ``cpu``; ``cpu``, ``cuda`` and ``cuda:N`` are themselves.
+    A CUDA device where no GPU is visible is a :class:`DeviceError`, or ``cpu`` when not ``strict``
+    (the driver's text encoder, which only needs to run somewhere)."""
+    if device == "cpu":
+        return "cpu"
+    if device != "auto" and not (device == "cuda" or device.startswith("cuda:")):
+        raise DeviceError(f"unknown device {device!r}; use cpu, cuda or auto")
+    import torch  # only when a GPU may be meant: `--device cpu` never imports torch here
+
+    if torch.cuda.is_available():
+        return "cuda" if device == "auto" else device
+    if device == "auto" or not strict:
+        return "cpu"
+    raise DeviceError(f"device {device!r} requested but no CUDA GPU is visible; use --device cpu")
+
+
 def encoder_path(spec: str) -> Path:
     """The folder an encoder spec (``default`` or a local folder) loads from."""
     if spec == DEFAULT:
@@ -103,4 +125,5 @@ def load_encoder(spec: str = DEFAULT, **kwargs) -> TextEncoder:
     return TextEncoder(spec, **kwargs)
 
 
-__all__ = ["TextEncoder", "load_encoder", "encoder_id_for", "encoder_path", "EncoderError", "DEFAULT", "DEFAULT_ENCODER_ID"]
+__all__ = ["TextEncoder", "load_encoder", "encoder_id_for", "encoder_path", "resolve_device", "DeviceError", "EncoderError",
+           "DEFAULT", "DEFAULT_ENCODER_ID"]

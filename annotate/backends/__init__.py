@@ -35,7 +35,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 from PIL import Image
 
@@ -237,39 +237,45 @@ class Backend(abc.ABC):
         return req.max_new_tokens if req.max_new_tokens is not None else self.options.max_new_tokens
 
 
-#: Registry: backend name -> "module:Class" (imported on use, so unused backends cost nothing).
-BACKENDS: dict[str, str] = {
-    "hf": "annotate.backends.hf:HFBackend",
-    "minicpm-v2.5": "annotate.backends.remote:MiniCPMV25Backend",
-    "qwen-vl-chat": "annotate.backends.remote:QwenVLChatBackend",
-    "openai": "annotate.backends.openai:OpenAIBackend",
+class Registered(NamedTuple):
+    """Where a backend's class and its options' dataclass live, as ``"module:Class"`` (imported on use)."""
+
+    backend: str
+    #: the options dataclass, when it extends :class:`BackendOptions` (``None``: BackendOptions itself)
+    options: str | None = None
+
+
+#: Registry: backend name -> where its class and options live. Both are imported only on use, and
+#: apart, so that checking a config's options imports no model code (``hf`` imports torch and
+#: transformers) and unused backends cost nothing.
+BACKENDS: dict[str, Registered] = {
+    "hf": Registered("annotate.backends.hf:HFBackend"),
+    "minicpm-v2.5": Registered("annotate.backends.remote:MiniCPMV25Backend"),
+    "qwen-vl-chat": Registered("annotate.backends.remote:QwenVLChatBackend"),
+    "openai": Registered("annotate.backends.openai:OpenAIBackend", "annotate.backends.openai:ServedOptions"),
 }
 
 
-#: Backends whose options extend :class:`BackendOptions` -> "module:Class" of their options (the
-#: others take BackendOptions). Apart from :data:`BACKENDS` so that checking a config's options
-#: imports no model code (``hf`` imports torch and transformers).
-BACKEND_OPTIONS: dict[str, str] = {
-    "openai": "annotate.backends.openai:ServedOptions",
-}
+def _registered(name: str) -> Registered:
+    if name not in BACKENDS:
+        raise BackendError(f"unknown backend {name!r}; known: {', '.join(BACKENDS)}")
+    return BACKENDS[name]
+
+
+def _load(where: str) -> Any:
+    module, cls = where.split(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def options_class(name: str) -> type[BackendOptions]:
     """The options dataclass of backend ``name`` (clear error listing the known backends)."""
-    if name not in BACKENDS:
-        raise BackendError(f"unknown backend {name!r}; known: {', '.join(BACKENDS)}")
-    if name not in BACKEND_OPTIONS:
-        return BackendOptions
-    module, cls = BACKEND_OPTIONS[name].split(":")
-    return getattr(importlib.import_module(module), cls)
+    options = _registered(name).options
+    return BackendOptions if options is None else _load(options)
 
 
 def backend_class(name: str) -> type[Backend]:
     """The class registered under ``name`` (clear error listing the known names)."""
-    if name not in BACKENDS:
-        raise BackendError(f"unknown backend {name!r}; known: {', '.join(BACKENDS)}")
-    module, cls = BACKENDS[name].split(":")
-    return getattr(importlib.import_module(module), cls)
+    return _load(_registered(name).backend)
 
 
 def resolve_model(model: str | os.PathLike) -> Path:

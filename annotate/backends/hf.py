@@ -26,7 +26,7 @@ from transformers import AutoModelForImageTextToText, AutoProcessor, LogitsProce
 
 from annotate.backends import Backend, BackendError, BackendOptions, GenRequest
 from annotate.backends.constrained import CommandLogitsProcessor, CommandTrie
-from annotate.backends.runtime import resolve_device, resolve_dtype, seed_all
+from annotate.backends.runtime import resolve_dtype, seed_all, torch_device
 
 
 def apply_max_pixels(image_processor, max_pixels: int, model_id: str) -> None:
@@ -74,7 +74,7 @@ class HFBackend(Backend):
 
     def __init__(self, model_id: str, model_path: Path, options: BackendOptions) -> None:
         super().__init__(model_id, model_path, options)
-        self.device = resolve_device(options.device)
+        self.device = torch_device(options.device)
         dtype = resolve_dtype(options.dtype, self.device)
         _refuse_remote_code(model_path, model_id)
         try:

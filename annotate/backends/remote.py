@@ -23,7 +23,7 @@ import torch
 from transformers import AutoModel, AutoModelForCausalLM, AutoProcessor, AutoTokenizer
 
 from annotate.backends import Backend, BackendError, BackendOptions, GenRequest
-from annotate.backends.runtime import resolve_device, resolve_dtype, seed_all
+from annotate.backends.runtime import resolve_dtype, seed_all, torch_device
 
 _PROCESSOR_FILES = ("processor_config.json", "preprocessor_config.json")
 
@@ -38,7 +38,7 @@ class RemoteCodeBackend(Backend):
         super().__init__(model_id, model_path, options)
         if options.max_pixels is not None:
             raise BackendError(f"max_pixels is not supported by the {self.name!r} backend (its code sizes images)")
-        self.device = resolve_device(options.device)
+        self.device = torch_device(options.device)
         kwargs: dict[str, Any] = {
             "trust_remote_code": options.trust_remote_code,  # True: get_backend refused to get here otherwise
             "local_files_only": True,

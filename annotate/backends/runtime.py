@@ -1,4 +1,4 @@
-"""Torch runtime choices shared by the backends: device, dtype, seeding."""
+"""Torch runtime choices shared by the backends: device (read by :func:`store.encoder.resolve_device`), dtype, seeding."""
 from __future__ import annotations
 
 import random
@@ -6,21 +6,18 @@ import random
 import torch
 
 from annotate.backends import BackendError
+from store.encoder import DeviceError, resolve_device
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
-def resolve_device(device: str) -> torch.device:
-    """``cpu``, ``cuda`` (error if none is visible) or ``auto`` (cuda when available)."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise BackendError(f"device {device!r} requested but no CUDA GPU is visible; use --device cpu")
-        return torch.device(device)
-    if device == "cpu":
-        return torch.device("cpu")
-    raise BackendError(f"unknown device {device!r}; use cpu, cuda or auto")
+def torch_device(device: str) -> torch.device:
+    """``--device`` as :func:`store.encoder.resolve_device` reads it, as a torch device; BackendError
+    for a device the model cannot run on."""
+    try:
+        return torch.device(resolve_device(device))
+    except DeviceError as exc:
+        raise BackendError(str(exc)) from None
 
 
 def resolve_dtype(dtype: str, device: torch.device) -> torch.dtype | str:

@@ -13,20 +13,13 @@ import typer
 from annotate.cli.common import SKIP_BAD, cli_errors, format_table, open_for_command, plain
 from annotate.reference import load_reference
 from annotate.review import read_reviews, verdict_table
+from store.encoder import resolve_device
 from store.reembed import reembed
 from store.references import add_reference
 from store.reviews import add_reviews
 
 _ENCODER_HELP = ("Folder of the store's own text encoder, where its run records do not name one that exists "
                  "here (the default encoder needs none).")
-
-
-def _device(device: str) -> str:
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def _format_hits(hits) -> str:
@@ -63,7 +56,7 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
                 from transformers.utils import logging as hf_logging
 
                 hf_logging.disable_progress_bar()  # the embed progress line is the one to watch
-            summary = reembed(store, out, encoder, device=_device(device), batch_size=batch_size,
+            summary = reembed(store, out, encoder, device=resolve_device(device), batch_size=batch_size,
                               annotation_set=annotation_set, rows_per_shard=rows_per_shard, progress=not quiet,
                               skip_bad=skip_bad)
         typer.echo(json.dumps(asdict(summary)) if as_json else summary.to_text())
@@ -83,7 +76,7 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Stored strategies nearest in meaning to TEXT (exact cosine search): key, similarity, strategy, commands."""
         with cli_errors():
-            st = open_for_command(store, skip_bad, encoder=encoder, encoder_device=_device(device))
+            st = open_for_command(store, skip_bad, encoder=encoder, encoder_device=resolve_device(device))
             hits = st.search(text, k, annotation_set=annotation_set, where=where)
             if as_json:
                 typer.echo("\n".join(json.dumps(plain(r)) for r in hits.to_pylist()))
