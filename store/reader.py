@@ -3,18 +3,16 @@
 Opening reads the manifest and checks each listed shard's footer (never globbing the folder, so a
 half-written or foreign file is never seen) and writes nothing. The DuckDB connection is opened
 lazily and reopened in a forked child (DuckDB is not fork-safe); lookups use numpy arrays loaded
-once per annotation set, indexed by :class:`store.keyindex.KeyIndex`. Embeddings load from the
-shards' raw float32 sidecars (:mod:`store.sidecar`, a read cache) where those check out, else
-from the Parquet column; either way the values are the same.
+once per annotation set (:mod:`store.setarrays`), indexed by :class:`store.keyindex.KeyIndex`.
+Embeddings load from the shards' raw float32 sidecars (:mod:`store.sidecar`, a read cache) where
+those check out, else from the Parquet column; either way the values are the same.
 """
 from __future__ import annotations
 
 import os
 import re
 import warnings
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +20,8 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
-from schemas import CATEGORIES, ONEHOT_SIZE, OPTIONS, PROB_SIZE
-from store import sidecar
-from store.arrays import fill
+from schemas import CATEGORIES, OPTIONS
 from store.confine import check_statements, confine, connect
 from store.embedfn import StoreEncoder, uses_embed
 from store.errors import (
@@ -37,7 +32,6 @@ from store.errors import (
     StoreError,
     require_utf8,
 )
-from store.keyindex import KeyIndex
 from store.manifest import MANIFEST_NAME, Manifest, not_a_folder
 from store.references import VIEW as REFERENCE_VIEW
 from store.references import attach_reference
@@ -45,6 +39,7 @@ from store.reviews import VIEW as REVIEW_VIEW
 from store.reviews import attach_reviews
 from store.runs import embedding_origins, served_by
 from store.selection import SET_ID_RE, enclosed, matching_sets, selected_keys
+from store.setarrays import PACKED, PACKED_WIDTH, SPECS, SetArrays, packed_view
 from store.shards import Shard, StoreContents, load_contents
 from store.vectors import exact_topk, normalise_rows
 from store.views import create_views
@@ -57,198 +52,12 @@ MISSING_POLICIES: tuple[str, ...] = ("error", "mask")
 DEFAULT_LOOKUP_COLUMNS: tuple[str, ...] = (
     "strategy_embedding", "command_onehot", "command_index", "strategy_valid", "command_valid")
 
-#: Columns lookup returns: numpy dtype and per-row shape (``None`` = the embedding size).
-#: ``command_index`` is derived from ``command_onehot``: option index per category, -1 if none.
-_SPECS: dict[str, tuple[type, tuple[int | None, ...]]] = {
-    "strategy_embedding": (np.float32, (None,)),
-    "command_onehot": (np.int8, (ONEHOT_SIZE,)),
-    "command_index": (np.int8, (len(CATEGORIES),)),
-    "strategy_valid": (np.bool_, ()),
-    "command_valid": (np.bool_, ()),
-    "command_probs": (np.float32, (PROB_SIZE,)),
-    "strategy_attempts": (np.int16, ()),
-    "command_attempts": (np.int16, ()),
-}
-#: Small per-row columns held side by side in one int8 (N, 18) array, so that a lookup gathers
-#: them in one pass over memory instead of four.
-_PACKED: dict[str, slice] = {
-    "command_onehot": slice(0, ONEHOT_SIZE),
-    "command_index": slice(ONEHOT_SIZE, ONEHOT_SIZE + len(CATEGORIES)),
-    "strategy_valid": slice(ONEHOT_SIZE + len(CATEGORIES), ONEHOT_SIZE + len(CATEGORIES) + 1),
-    "command_valid": slice(ONEHOT_SIZE + len(CATEGORIES) + 1, ONEHOT_SIZE + len(CATEGORIES) + 2),
-}
-_PACKED_WIDTH = ONEHOT_SIZE + len(CATEGORIES) + 2
 #: ``strategy_text`` comes back as a ``pyarrow.LargeStringArray`` (null where absent or no text).
-LOOKUP_COLUMNS: tuple[str, ...] = (*_SPECS, "strategy_text", "key", "present")
-
-
-def _packed_view(packed: np.ndarray, column: str) -> np.ndarray:
-    """One column of a packed (N, 18) array (or of rows gathered from it), with its own dtype and shape."""
-    part = packed[:, _PACKED[column]]
-    return part[:, 0].view(np.bool_) if _SPECS[column][0] is np.bool_ else part
+LOOKUP_COLUMNS: tuple[str, ...] = (*SPECS, "strategy_text", "key", "present")
 
 
 # DuckDB connections inherited across fork must never be used or destroyed in the child.
 _INHERITED: list[Any] = []
-
-
-def _command_index(onehot: np.ndarray) -> np.ndarray:
-    """(N, 12) one-hot -> (N, 4) int8 option index per category (-1 where the category has no slot set)."""
-    groups = onehot.reshape(onehot.shape[0], len(CATEGORIES), -1)
-    idx = groups.argmax(axis=2).astype(np.int8)
-    idx[groups.max(axis=2) <= 0] = -1
-    return idx
-
-
-@dataclass(frozen=True)
-class _Piece:
-    """One row group of a shard: where its rows of the set go in the set's arrays."""
-
-    path: Path
-    row_group: int
-    start: int  # the row group's first row in the shard
-    offset: int
-    rows: int
-    mask: np.ndarray | None  # which of the row group's rows belong to the set (None: all)
-    sidecar: Path | None  # the shard's checked embedding sidecar
-
-
-def _read_threads() -> int:
-    """Row groups decoded at once: Parquet decodes one column chunk on one thread, so loading a
-    single column is parallel only across row groups. Capped to bound the decoded pages in flight."""
-    return max(1, min(len(os.sched_getaffinity(0)), 8))
-
-
-class _SetArrays:
-    """One annotation set's rows in numpy, in load order (manifest order, then row order)."""
-
-    def __init__(self, set_id: str, shards: list[Shard], report: Callable[[str], None] = warnings.warn) -> None:
-        """``report`` is told about each sidecar that failed while loading (its rows come from Parquet)."""
-        self.set_id = set_id
-        self.report = report
-        self.shards = [s for s in shards if s.sets.get(set_id)]
-        self.rows = sum(s.sets[set_id] for s in self.shards)
-        self.arrays: dict[str, np.ndarray] = {}
-        self._index: KeyIndex | None = None
-        self._texts: pa.LargeStringArray | None = None
-        self._pieces: list[_Piece] | None = None
-
-    def pieces(self) -> list[_Piece]:
-        """The set's row groups in load order, with their offsets (masks read for mixed shards)."""
-        if self._pieces is None:
-            pieces, offset = [], 0
-            for shard in self.shards:
-                md = pq.ParquetFile(shard.path).metadata
-                mixed = shard.sets[self.set_id] != shard.rows
-                start = 0
-                for rg in range(md.num_row_groups):
-                    mask = None
-                    n = group_rows = md.row_group(rg).num_rows
-                    if mixed:
-                        col = pq.ParquetFile(shard.path).read_row_group(rg, columns=["annotation_set"]).column(0)
-                        mask = pc.equal(col.cast(pa.string()), self.set_id).combine_chunks().to_numpy(zero_copy_only=False)
-                        n = int(mask.sum())
-                    if n:
-                        pieces.append(_Piece(shard.path, rg, start, offset, n, mask, shard.sidecar))
-                        offset += n
-                    start += group_rows
-            if offset != self.rows:
-                raise StoreError(f"annotation set {self.set_id}: shards hold {offset} rows, the manifest records {self.rows}")
-            self._pieces = pieces
-        return self._pieces
-
-    def map(self, fn: Callable[[_Piece], Any]) -> list[Any]:
-        """``fn`` over every piece, several row groups at once; results in piece order."""
-        pieces = self.pieces()
-        if len(pieces) <= 1 or _read_threads() == 1:
-            return [fn(p) for p in pieces]
-        with ThreadPoolExecutor(_read_threads()) as pool:
-            return list(pool.map(fn, pieces))
-
-    @staticmethod
-    def _read(piece: _Piece, column: str) -> pa.Array:
-        """One column of a piece, all rows of the row group."""
-        col = pq.ParquetFile(piece.path).read_row_group(piece.row_group, columns=[column], use_threads=False).column(0)
-        return col.combine_chunks()
-
-    def read_keys(self, piece: _Piece) -> pa.Array:
-        """The keys of the set's rows in a piece."""
-        k = self._read(piece, "key")
-        return k if piece.mask is None else k.filter(pa.array(piece.mask))
-
-    def index(self) -> KeyIndex:
-        """The key index (built on first use): newest-wins by created_at, then load order."""
-        if self._index is None:
-            created = np.empty(self.rows, dtype=np.int64)
-
-            def read(p: _Piece) -> list[str]:
-                fill(created[p.offset:p.offset + p.rows], self._read(p, "created_at").cast(pa.int64()), p.mask)
-                return self.read_keys(p).cast(pa.string()).to_pylist()
-
-            keys = [k for part in self.map(read) for k in part]
-            order = None if self.rows < 2 or bool((np.diff(created) >= 0).all()) else created
-            self._index = KeyIndex(keys, order)
-            del keys
-            pa.default_memory_pool().release_unused()
-        return self._index
-
-    def _load_piece(self, out: np.ndarray, p: _Piece, column: str) -> None:
-        """Fill the piece's slice of ``out``: embeddings from the sidecar when it has one, else Parquet."""
-        dest = out[p.offset:p.offset + p.rows]
-        if column == sidecar.COLUMN and p.sidecar is not None:
-            try:
-                if p.mask is None:
-                    sidecar.read_rows(p.sidecar, p.start, dest)
-                else:
-                    whole = np.empty((len(p.mask), dest.shape[1]), dtype=dest.dtype)
-                    sidecar.read_rows(p.sidecar, p.start, whole)
-                    dest[...] = whole[p.mask]
-                return
-            except (OSError, sidecar.SidecarError) as exc:
-                self.report(f"{p.sidecar.name}: {exc}; decoded {p.path.name} instead (same values, slower)")
-        fill(dest, self._read(p, column), p.mask)
-
-    def _load(self, out: np.ndarray, column: str) -> None:
-        """Fill ``out`` (rows of this set, load order) with a stored column, row groups in parallel."""
-        self.map(lambda p: self._load_piece(out, p, column))
-
-    def texts(self) -> pa.LargeStringArray:
-        """The whole set's strategy texts, one Arrow array (64-bit offsets: no 2 GB limit)."""
-        if self._texts is None:
-            def read(p: _Piece) -> pa.Array:
-                t = self._read(p, "strategy_text")
-                return (t if p.mask is None else t.filter(pa.array(p.mask))).cast(pa.large_string())
-
-            parts = self.map(read)
-            self._texts = pa.concat_arrays(parts) if parts else pa.array([], pa.large_string())
-            pa.default_memory_pool().release_unused()
-        return self._texts
-
-    def packed(self) -> np.ndarray:
-        """The (N, 18) int8 array of one-hot, command index and both validity flags (see _PACKED)."""
-        if "_packed" not in self.arrays:
-            packed = np.zeros((self.rows, _PACKED_WIDTH), dtype=np.int8)
-            self._load(packed[:, _PACKED["command_onehot"]], "command_onehot")
-            for flag in ("strategy_valid", "command_valid"):
-                self._load(packed[:, _PACKED[flag].start], flag)
-            step = 1 << 20  # derive the indices in slices: bounded temporaries
-            for a in range(0, self.rows, step):
-                packed[a:a + step, _PACKED["command_index"]] = _command_index(packed[a:a + step, _PACKED["command_onehot"]])
-            self.arrays["_packed"] = packed
-            pa.default_memory_pool().release_unused()
-        return self.arrays["_packed"]
-
-    def array(self, column: str, embedding_dim: int) -> np.ndarray:
-        """The whole set's values of a lookup column (loaded on first use into one buffer)."""
-        if column in _PACKED:
-            return _packed_view(self.packed(), column)
-        if column not in self.arrays:
-            dtype, shape = _SPECS[column]
-            out = np.empty((self.rows, *(embedding_dim if s is None else s for s in shape)), dtype=dtype)
-            self._load(out, column)
-            self.arrays[column] = out
-            pa.default_memory_pool().release_unused()  # decoded pages would stay resident in Arrow's pool
-        return self.arrays[column]
 
 
 class Store:
@@ -265,7 +74,7 @@ class Store:
         self.encoder_id: str = contents.manifest.encoder_id
         self._con: duckdb.DuckDBPyConnection | None = None
         self._con_pid: int | None = None
-        self._sets: dict[str, _SetArrays] = {}
+        self._sets: dict[str, SetArrays] = {}
         self._ids: list[str] | None = None
         #: The store's own text encoder for embed() and search (found and loaded on first use).
         self.encoder = StoreEncoder(root, self.encoder_id, self.embedding_dim, spec=encoder, device=encoder_device)
@@ -424,9 +233,9 @@ class Store:
         raise AnnotationSetError(f"annotation_set={predicate!r} matches no annotation set of store {self.root}; "
                                  f"sets: {self._describe_sets()}")
 
-    def _arrays(self, set_id: str) -> _SetArrays:
+    def _arrays(self, set_id: str) -> SetArrays:
         if set_id not in self._sets:
-            self._sets[set_id] = _SetArrays(set_id, self.shards, self._sidecar_failed)
+            self._sets[set_id] = SetArrays(set_id, self.shards, self._sidecar_failed)
         return self._sets[set_id]
 
     def _sidecar_failed(self, note: str) -> None:
@@ -505,11 +314,11 @@ class Store:
         out: dict[str, Any] = {}
         absent = None if present.all() else ~present
         arrays = self._arrays(sid) if sid is not None else None
-        if any(c in _PACKED for c in columns):
-            packed = arrays.packed()[rows] if arrays else np.zeros((len(keys), _PACKED_WIDTH), dtype=np.int8)
+        if any(c in PACKED for c in columns):
+            packed = arrays.packed()[rows] if arrays else np.zeros((len(keys), PACKED_WIDTH), dtype=np.int8)
             if absent is not None:
                 packed[absent] = 0
-                packed[absent, _PACKED["command_index"]] = -1
+                packed[absent, PACKED["command_index"]] = -1
         for col in columns:
             if col == "key":
                 out["key"] = np.asarray(keys, dtype=object)
@@ -518,11 +327,11 @@ class Store:
                     out[col] = pa.nulls(len(keys), pa.large_string())
                 else:
                     out[col] = arrays.texts().take(pa.array(rows, mask=absent))
-            elif col in _PACKED:
-                out[col] = np.ascontiguousarray(_packed_view(packed, col))
+            elif col in PACKED:
+                out[col] = np.ascontiguousarray(packed_view(packed, col))
             elif col != "present":
                 if arrays is None:  # empty store: every key absent
-                    dtype, shape = _SPECS[col]
+                    dtype, shape = SPECS[col]
                     vals = np.zeros((len(keys), *(self.embedding_dim if s is None else s for s in shape)), dtype=dtype)
                 else:
                     vals = arrays.array(col, self.embedding_dim)[rows]
@@ -685,7 +494,7 @@ def pending(root: str | os.PathLike, keys: Sequence[str], annotation_set: str, *
     contents = load_contents(root, skip_bad=skip_bad)
     if contents is None or not keys:
         return keys
-    arrays = _SetArrays(annotation_set, contents.shards)
+    arrays = SetArrays(annotation_set, contents.shards)
     done = arrays.map(arrays.read_keys)
     if not done:
         return keys
