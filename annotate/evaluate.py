@@ -41,12 +41,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from annotate.reference import DATASETS, load_reference, reference_info
 from schemas import CATEGORIES, OPTIONS
 from schemas.errors import RealadError
 from store import Store, open_store
-
-#: Datasets whose frames a reference can describe (the ``dataset`` column of a reference table).
-REFERENCE_DATASETS: tuple[str, ...] = ("nuscenes", "bench2drive")
+from store.references import reference_path
 
 
 class EvalError(RealadError, ValueError):
@@ -496,7 +495,7 @@ def _sets_to_evaluate(st: Store, set_id: str | None) -> list[str]:
 
 def _check_dataset(sources: set[str], datasets: Sequence[str]) -> None:
     """Refuse a reference for nuScenes on a store of Bench2Drive rows (or the other way round)."""
-    known = sources & set(REFERENCE_DATASETS)  # folder / manifest rows carry no dataset: the keys decide
+    known = sources & set(DATASETS)  # folder / manifest rows carry no dataset: the keys decide
     if datasets and known and not known & set(datasets):
         raise EvalError(f"the reference is for {', '.join(datasets)} but the store's rows come from "
                         f"{', '.join(sorted(known))} (their source column); give the reference of the "
@@ -505,9 +504,6 @@ def _check_dataset(sources: set[str], datasets: Sequence[str]) -> None:
 
 def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
     """The reference a store keeps (``realad store add-reference``) and what describes it in a report."""
-    from annotate.reference import load_reference, reference_info
-    from store.references import reference_path
-
     path = reference_path(st.root)
     if not path.is_file():
         raise EvalError(f"store {st.root} keeps no reference: give --reference FILE or --reference-root ROOT "

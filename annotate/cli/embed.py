@@ -6,21 +6,20 @@ Both turn store errors into one ``error: ...`` line and exit code 2, like the ot
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import typer
 
 from annotate.cli.common import SKIP_BAD, cli_errors, format_table, open_for_command, plain
+from annotate.reference import load_reference
+from annotate.review import read_reviews, verdict_table
+from store.encoder import resolve_device
+from store.reembed import reembed
+from store.references import add_reference
+from store.reviews import add_reviews
 
 _ENCODER_HELP = ("Folder of the store's own text encoder, where its run records do not name one that exists "
                  "here (the default encoder needs none).")
-
-
-def _device(device: str) -> str:
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def _format_hits(hits) -> str:
@@ -52,16 +51,12 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
         skip_bad: bool = SKIP_BAD,
     ) -> None:
         """Re-embed every stored strategy with another text encoder into a new store; the VLM does not run."""
-        from dataclasses import asdict
-
-        from store.reembed import reembed
-
         with cli_errors():
             if not quiet:
                 from transformers.utils import logging as hf_logging
 
                 hf_logging.disable_progress_bar()  # the embed progress line is the one to watch
-            summary = reembed(store, out, encoder, device=_device(device), batch_size=batch_size,
+            summary = reembed(store, out, encoder, device=resolve_device(device), batch_size=batch_size,
                               annotation_set=annotation_set, rows_per_shard=rows_per_shard, progress=not quiet,
                               skip_bad=skip_bad)
         typer.echo(json.dumps(asdict(summary)) if as_json else summary.to_text())
@@ -81,7 +76,7 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Stored strategies nearest in meaning to TEXT (exact cosine search): key, similarity, strategy, commands."""
         with cli_errors():
-            st = open_for_command(store, skip_bad, encoder=encoder, encoder_device=_device(device))
+            st = open_for_command(store, skip_bad, encoder=encoder, encoder_device=resolve_device(device))
             hits = st.search(text, k, annotation_set=annotation_set, where=where)
             if as_json:
                 typer.echo("\n".join(json.dumps(plain(r)) for r in hits.to_pylist()))
@@ -95,9 +90,6 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Keep reference commands in the store: SQL and where= predicates then see them as ref_* columns
         of the view `annotations_ref` (e.g. `direction = ref_direction`)."""
-        from annotate.reference import load_reference
-        from store.references import add_reference
-
         with cli_errors():
             path = add_reference(store, load_reference(reference))
             st = open_for_command(store, False)
@@ -112,9 +104,6 @@ def register(app: typer.Typer, store_app: typer.Typer) -> None:
     ) -> None:
         """Keep human verdicts in the store: SQL and where= predicates then see them as review_* columns of
         the view `annotations_reviewed` (e.g. `review_accepted`: frames a reviewer accepted)."""
-        from annotate.review import read_reviews, verdict_table
-        from store.reviews import add_reviews
-
         with cli_errors():
             st = open_for_command(store, False)
             checked = read_reviews(files, st)  # every file checked before any is kept
