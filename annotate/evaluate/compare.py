@@ -1,0 +1,286 @@
+"""The comparison behind ``realad eval``: a store's annotation sets against a reference table (or
+another set of the same store), read once per set through DuckDB and joined to the reference with
+Arrow; the figures come from :mod:`annotate.evaluate.metrics`, the report objects from
+:mod:`annotate.evaluate.results`."""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from contextlib import closing
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from annotate.evaluate.metrics import Paired, figures, mcnemar_p
+from annotate.evaluate.results import DISAGREEMENT_SCHEMA, CategoryReport, EvalReport, SetReport
+from annotate.reference import DATASETS, load_reference, reference_info
+from schemas import CATEGORIES, OPTIONS
+from schemas.errors import RealadError
+from store import Store, open_store
+from store.references import reference_path
+
+
+class EvalError(RealadError, ValueError):
+    """The comparison cannot be made as asked (no shared keys, wrong dataset, bad reference, ...)."""
+
+
+# -- the comparison ---------------------------------------------------------------------------------
+def _as_strings(col: pa.ChunkedArray | pa.Array) -> pa.Array:
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if pa.types.is_dictionary(arr.type):
+        arr = arr.cast(pa.string())
+    if not (pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type) or pa.types.is_null(arr.type)):
+        raise EvalError(f"column of type {arr.type}, expected strings")
+    return arr.cast(pa.string())
+
+
+def _check_categories(categories: Sequence[str] | None) -> tuple[str, ...]:
+    if not categories:
+        return CATEGORIES
+    unknown = [c for c in categories if c not in CATEGORIES]
+    if unknown:
+        raise EvalError(f"unknown categor{'y' if len(unknown) == 1 else 'ies'} {', '.join(map(repr, unknown))}; "
+                        f"categories: {', '.join(CATEGORIES)}")
+    return tuple(c for c in CATEGORIES if c in categories)  # canonical order
+
+
+def check_reference(reference: pa.Table, where: str = "reference") -> pa.Table:
+    """The reference as (key, dataset, one string column per category), checked.
+
+    Raises :class:`EvalError` naming the first offending key: no ``key`` column, a null or repeated
+    key, an option that is not canonical (``schemas.OPTIONS``). A category column that is absent
+    counts as all null (nothing to compare); extra columns (measured quantities) are left out.
+    """
+    if "key" not in reference.column_names:
+        raise EvalError(f"{where}: no 'key' column (columns: {', '.join(reference.column_names) or 'none'})")
+    keys = _as_strings(reference.column("key"))
+    if keys.null_count:
+        raise EvalError(f"{where}: {keys.null_count} row(s) without a key")
+    if pc.count_distinct(keys).as_py() != len(keys):
+        counts = pc.value_counts(keys)
+        dup = next(v["values"] for v in counts.to_pylist() if v["counts"] > 1)
+        raise EvalError(f"{where}: key {dup!r} appears more than once; a reference has one row per frame")
+    cols: dict[str, pa.Array] = {"key": keys}
+    n = len(keys)
+    cols["dataset"] = (_as_strings(reference.column("dataset")) if "dataset" in reference.column_names
+                       else pa.nulls(n, pa.string()))
+    for cat in CATEGORIES:
+        if cat not in reference.column_names:
+            cols[cat] = pa.nulls(n, pa.string())
+            continue
+        try:
+            values = _as_strings(reference.column(cat))
+        except EvalError as exc:
+            raise EvalError(f"{where}: {cat} {exc}") from None
+        bad = pc.and_(pc.is_valid(values), pc.invert(pc.is_in(values, value_set=pa.array(OPTIONS[cat]))))
+        if pc.any(bad).as_py():
+            i = int(pc.index(bad, True).as_py())
+            raise EvalError(f"{where}: key {keys[i].as_py()!r} has {cat} {values[i].as_py()!r}, not one of "
+                            f"{', '.join(OPTIONS[cat])}")
+        cols[cat] = values
+    return pa.table(cols)
+
+
+_REF_TABLE = "_realad_eval_reference"
+_ROWS_TABLE = "_realad_eval_rows"
+
+
+def _set_table(st: Store, set_id: str) -> pa.Table:
+    """key, source and each category (null where the command is invalid) of one set, one row per key."""
+    cats = ", ".join(f"CASE WHEN command_valid THEN {c}::VARCHAR END AS {c}" for c in CATEGORIES)
+    return st.sql(f"SELECT key, source::VARCHAR AS dataset, {cats} FROM annotations WHERE annotation_set = $s",
+                  {"s": set_id})
+
+
+class _Joined:
+    """The evaluated sets' rows joined to the reference, materialised once in a DuckDB temp table.
+
+    One pass over the ``annotations`` view (its newest-wins window is the costly part) serves the
+    dataset check and every set: each category is then a GROUP BY over (reference, annotation) and
+    the disagreements one filtered scan. ``close()`` drops the table (``contextlib.closing``).
+    """
+
+    def __init__(self, st: Store, ids: Sequence[str], ref: pa.Table, categories: Sequence[str]) -> None:
+        self.st, self.ref, self.categories = st, ref, tuple(categories)
+        self._con = st.connection()
+        self._con.register(_REF_TABLE, ref)
+        try:
+            ann = ", ".join(f"CASE WHEN a.command_valid THEN a.{c}::VARCHAR END AS {c}" for c in categories)
+            refs = ", ".join(f"r.{c} AS ref_{c}" for c in categories)
+            st.execute(f"CREATE OR REPLACE TEMP TABLE {_ROWS_TABLE} AS SELECT a.annotation_set::VARCHAR AS annotation_set, "
+                   f"a.key, a.source::VARCHAR AS source, r.key IS NOT NULL AS in_ref, {ann}, {refs} "
+                   f"FROM annotations AS a LEFT JOIN {_REF_TABLE} AS r ON a.key = r.key "
+                   "WHERE list_contains($ids, a.annotation_set)", {"ids": list(ids)})
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        self.st.execute(f"DROP TABLE IF EXISTS {_ROWS_TABLE}")
+        self._con.unregister(_REF_TABLE)
+
+    def sources(self) -> set[str]:
+        return set(self.st.sql(f"SELECT DISTINCT source FROM {_ROWS_TABLE}").column("source").to_pylist())
+
+    def example_key(self) -> str | None:
+        return self.st.sql(f"SELECT min(key) AS k FROM {_ROWS_TABLE}").column("k")[0].as_py()
+
+    def paired(self, a: str, b: str) -> list[Paired]:
+        """Per compared category, the two sets' correctness on the frames both answered and the reference states."""
+        out = []
+        for cat in self.categories:
+            if self.ref.column(cat).null_count == self.ref.num_rows:
+                continue
+            t = self.st.sql(
+                f"SELECT count(*) AS n, count(*) FILTER (WHERE x.{cat} = x.ref_{cat}) AS right_a, "
+                f"count(*) FILTER (WHERE y.{cat} = y.ref_{cat}) AS right_b, "
+                f"count(*) FILTER (WHERE x.{cat} = x.ref_{cat} AND y.{cat} <> y.ref_{cat}) AS only_a, "
+                f"count(*) FILTER (WHERE x.{cat} <> x.ref_{cat} AND y.{cat} = y.ref_{cat}) AS only_b "
+                f"FROM {_ROWS_TABLE} AS x JOIN {_ROWS_TABLE} AS y ON x.key = y.key "
+                f"WHERE x.annotation_set = $a AND y.annotation_set = $b AND x.{cat} IS NOT NULL "
+                f"AND y.{cat} IS NOT NULL AND x.ref_{cat} IS NOT NULL", {"a": a, "b": b}).to_pylist()[0]
+            n = int(t["n"])
+            out.append(Paired(cat, a, b, n, t["right_a"] / n if n else None, t["right_b"] / n if n else None,
+                              int(t["only_a"]), int(t["only_b"]), mcnemar_p(int(t["only_a"]), int(t["only_b"]))))
+        return out
+
+    def report(self, set_id: str, info: dict[str, Any], ref_name: str) -> SetReport:
+        """One set's figures against the reference."""
+        st, p = self.st, {"s": set_id}
+        rows = f"{_ROWS_TABLE} WHERE annotation_set = $s"
+        totals = st.sql(f"SELECT count(*) AS frames, count(*) FILTER (WHERE in_ref) AS with_ref FROM {rows}", p)
+        frames, with_ref = (int(totals.column(c)[0].as_py()) for c in ("frames", "with_ref"))
+        reports: dict[str, CategoryReport] = {}
+        not_compared: dict[str, str] = {}
+        for cat in self.categories:
+            if self.ref.column(cat).null_count == self.ref.num_rows:
+                not_compared[cat] = f"{ref_name} has no {cat}"
+                continue
+            labels = OPTIONS[cat]
+            counts = st.sql(f"SELECT ref_{cat} AS r, {cat} AS a, count(*) AS n FROM {rows} GROUP BY ALL", p).to_pylist()
+            confusion = np.zeros((len(labels), len(labels)), dtype=np.int64)
+            no_ref = invalid = 0
+            for c in counts:
+                if c["r"] is None:
+                    no_ref += c["n"]
+                elif c["a"] is None:
+                    invalid += c["n"]
+                else:
+                    confusion[labels.index(c["r"]), labels.index(c["a"])] += c["n"]
+            reports[cat] = CategoryReport(cat, frames, no_ref, invalid, figures(confusion, labels))
+        compared = [c for c in self.categories if c in reports]
+        if compared:
+            scans = " UNION ALL ".join(
+                f"SELECT key, '{cat}' AS category, {cat} AS annotation, ref_{cat} AS reference, {i} AS _order "
+                f"FROM {rows} AND {cat} <> ref_{cat}" for i, cat in enumerate(compared))
+            dis = st.sql(f"SELECT key, category, annotation, reference FROM ({scans}) ORDER BY key, _order", p)
+            disagreements = dis.cast(DISAGREEMENT_SCHEMA)
+        else:
+            disagreements = DISAGREEMENT_SCHEMA.empty_table()
+        return SetReport(set_id, info, frames, with_ref, reports, not_compared, disagreements)
+
+
+def _open(store: str | os.PathLike | Store) -> tuple[Store, bool]:
+    return (store, False) if isinstance(store, Store) else (open_store(store), True)
+
+
+def _sets_to_evaluate(st: Store, set_id: str | None) -> list[str]:
+    ids = [s["id"] for s in st.annotation_sets()]
+    if not ids:
+        raise EvalError(f"store {st.root} holds no annotations")
+    if set_id is None:
+        return ids
+    return [st.resolve_set(set_id)]  # AnnotationSetError lists the known sets
+
+
+def _check_dataset(sources: set[str], datasets: Sequence[str]) -> None:
+    """Refuse a reference for nuScenes on a store of Bench2Drive rows (or the other way round)."""
+    known = sources & set(DATASETS)  # folder / manifest rows carry no dataset: the keys decide
+    if datasets and known and not known & set(datasets):
+        raise EvalError(f"the reference is for {', '.join(datasets)} but the store's rows come from "
+                        f"{', '.join(sorted(known))} (their source column); give the reference of the "
+                        "dataset that was annotated")
+
+
+def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
+    """The reference a store keeps (``realad store add-reference``) and what describes it in a report."""
+    path = reference_path(st.root)
+    if not path.is_file():
+        raise EvalError(f"store {st.root} keeps no reference: give --reference FILE or --reference-root ROOT "
+                        "--source nuscenes|bench2drive, or keep one in the store with `realad store add-reference "
+                        "STORE FILE`")
+    table = load_reference(path)
+    info = reference_info(table)
+    return table, {"stored": str(path), **{k: info[k] for k in ("root", "source_options", "rules") if k in info}}
+
+
+def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_id: str | None = None, *,
+             categories: Sequence[str] | None = None, reference_info: dict[str, Any] | None = None) -> EvalReport:
+    """Each annotation set of ``store`` (or only ``set_id``, a unique prefix works) against ``reference``.
+
+    ``reference`` has ``key``, optionally ``dataset``, and ``direction``/``lane``/``speed``/
+    ``emergency`` (canonical option names or null), as :func:`annotate.reference.compute_reference`
+    and :func:`annotate.reference.load_reference` give it; a category the reference never states
+    (nuScenes lane) is left out and said so in ``not_compared``. ``None``: the reference the store
+    keeps (:func:`stored_reference`). ``reference_info`` describes it in the report (path or root,
+    ...). ``store`` is a folder or an open :class:`store.Store`.
+
+    Raises :class:`EvalError` when no key of the evaluated sets is in the reference, when the
+    reference is for another dataset than the store's rows (their ``source``), for a bad reference,
+    an unknown category or no reference at all; :class:`store.AnnotationSetError` (listing the sets)
+    for an unknown set.
+    """
+    cats = _check_categories(categories)
+    st, owned = _open(store)
+    try:
+        if reference is None:
+            reference, stored = stored_reference(st)
+            reference_info = {**stored, **(reference_info or {})}
+        ref = check_reference(reference)
+        datasets = sorted(set(pc.unique(ref.column("dataset").drop_null()).to_pylist()))
+        info = {"kind": "reference", **(reference_info or {}), "dataset": ", ".join(datasets) or None,
+                "keys": ref.num_rows}
+        ids = _sets_to_evaluate(st, set_id)
+        infos = {s["id"]: s for s in st.annotation_sets()}
+        with closing(_Joined(st, ids, ref, cats)) as joined:
+            _check_dataset(joined.sources(), datasets)
+            reports = [joined.report(sid, infos.get(sid, {}), "the reference") for sid in ids]
+            if not any(r.with_reference for r in reports):
+                raise EvalError(f"no key of store {st.root} is in the reference ({sum(r.frames for r in reports)} "
+                                f"store rows, {ref.num_rows} reference keys; e.g. store {joined.example_key()!r}, "
+                                f"reference {ref.column('key')[0].as_py() if ref.num_rows else None!r}): was the "
+                                "reference made from the dataset (version, split) that was annotated?")
+            paired = [p for i, a in enumerate(ids) for b in ids[i + 1:] for p in joined.paired(a, b)]
+        return EvalReport(str(st.root), info, reports, paired)
+    finally:
+        if owned:
+            st.close()
+
+
+def compare_sets(store: str | os.PathLike | Store, set_id: str, against_set: str, *,
+                 categories: Sequence[str] | None = None) -> EvalReport:
+    """The figures of ``set_id`` against ``against_set`` of the same store (which plays the reference:
+    rows of the confusion matrices). Only frames both sets annotated validly are compared; coverage is
+    out of ``set_id``'s frames."""
+    cats = _check_categories(categories)
+    st, owned = _open(store)
+    try:
+        a, b = st.resolve_set(set_id), st.resolve_set(against_set)
+        if a is None:
+            raise EvalError(f"store {st.root} holds no annotations")
+        if a == b:
+            raise EvalError(f"--set and --against-set both name annotation set {a}; give two different sets")
+        ref = check_reference(_set_table(st, b), where=f"annotation set {b}")
+        infos = {s["id"]: s for s in st.annotation_sets()}
+        with closing(_Joined(st, [a], ref, cats)) as joined:
+            report = joined.report(a, infos[a], f"annotation set {b}")
+        if not report.with_reference:
+            raise EvalError(f"annotation sets {a} and {b} share no key ({report.frames} and {ref.num_rows} frames)")
+        ref_info = {"kind": "annotation_set", "annotation_set": b, "model_id": infos[b].get("model_id"),
+                    "command_mode": infos[b].get("command_mode"), "keys": ref.num_rows}
+        return EvalReport(str(st.root), ref_info, [report])
+    finally:
+        if owned:
+            st.close()
