@@ -3,8 +3,9 @@
 It stands beside the pipeline's core (sources -> backends -> engine -> parse -> encoder) and uses
 it exactly as a real run does; nothing in the core imports it.
 
-- :mod:`annotate.demo.scenes`: the scene generator (attributes, the rules that decide each scene's
-  commands, rendering);
+- :mod:`annotate.demo.scenes`: the scene generator (a seed -> image, commands, strategy text), over
+  :mod:`annotate.demo.rules` (the attributes and the rules that decide each scene's commands) and
+  :mod:`annotate.demo.drawing` (rendering);
 - :mod:`annotate.demo.motion`: the ego motion a scene's commands imply, written into the demo's
   nuScenes layout so that ``realad reference`` reads the commands back;
 - :mod:`annotate.demo.tiny`: tiny real transformers VLMs built offline from configs;
