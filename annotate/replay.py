@@ -14,7 +14,8 @@ which the caller passes). Secrets never are: a record holds the *name* of the AP
 Paths are replayed as recorded (as they were given); override ``root`` and ``store`` on a machine
 where the data live elsewhere.
 
-Older records are read too: ``"shard": [i, n]`` (the old name of ``part``) becomes ``part``.
+Older records are read too (:meth:`store.runs.RunRecord.from_json` reads 0.1's ``"shard": [i, n]`` as
+``part``).
 """
 from __future__ import annotations
 
@@ -30,8 +31,6 @@ from store.runs import EMBED_KIND, read_run_record
 OPTION_DICTS = ("source_options", "backend_options", "executor_options")
 #: Fields a replay does not take from the record.
 NOT_REPLAYED = ("run_id", "progress")
-#: Old config field names -> today's.
-RENAMED = {"shard": "part"}
 
 
 def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
@@ -45,13 +44,9 @@ def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
         raise AnnotateError(f"--from-run {p}: not a readable run record ({type(exc).__name__}: {exc})") from None
     if record.kind == EMBED_KIND:
         raise AnnotateError(f"--from-run {p}: a `realad embed` run, not an annotate run")
-    if not isinstance(record.config, dict) or not record.config:
+    if not record.config:
         raise AnnotateError(f"--from-run {p}: not a run record of realad annotate (no \"config\" object)")
     config = dict(record.config)
-    for old, new in RENAMED.items():
-        if old in config:
-            value = config.pop(old)
-            config.setdefault(new, value)
     known = {f.name for f in dataclasses.fields(AnnotateConfig)}
     unknown = sorted(set(config) - known)
     if unknown:
@@ -65,8 +60,7 @@ def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
         config["prompt_dirs"] = tuple(config["prompt_dirs"])
     for name in OPTION_DICTS:
         config[name] = dict(config.get(name) or {})
-    summary = record.summary if isinstance(record.summary, dict) else {}
-    return str(summary.get("run_id") or record.run_id), config
+    return str(record.summary.get("run_id") or record.run_id), config
 
 
 def apply_overrides(config: dict[str, Any], overrides: dict[str, Any]) -> list[str]:

@@ -39,6 +39,11 @@ class BadArgumentError(StoreError, ValueError):
     an unknown column or policy); the message names the argument."""
 
 
+class FeatureError(StoreError, ValueError):
+    """Features or a feature set the memory buffer (:mod:`store.memory`) cannot take or read (the
+    message names the row, key or file)."""
+
+
 class EncoderUnavailableError(StoreError):
     """``embed()`` / search needs the store's text encoder and it cannot be found or loaded here."""
 

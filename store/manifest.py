@@ -60,7 +60,7 @@ from typing import Any
 
 from schemas import SCHEMA_VERSION
 from store.atomic import atomic_write_bytes
-from store.errors import NotAStoreError, StoreError, StoreMismatchError
+from store.errors import FeatureError, NotAStoreError, StoreError, StoreMismatchError
 
 MANIFEST_NAME = "manifest.json"
 LOCK_NAME = ".lock"
@@ -75,6 +75,9 @@ FORMAT = "realad-store"
 FEATURES_FORMAT = "realad-features"
 #: Version of a feature set manifest's layout.
 FEATURES_MANIFEST_VERSION = 1
+#: The tag a feature manifest had in realad-annotate 0.1, before it took the store manifest's style
+#: (:meth:`FeatureManifest.from_json` still reads it, as manifest_version 1).
+OLD_FEATURES_FORMAT = "realad.features/1"
 #: Version of the manifest's own layout (independent of the row schema version).
 MANIFEST_VERSION = 1
 #: What rewrites a store of an older schema version (shipped with the first schema break).
@@ -150,6 +153,45 @@ class Manifest:
                    shards=shards, annotation_sets=sets, retired=retired)
 
 
+@dataclass
+class FeatureManifest:
+    """The typed form of a feature set's manifest, ``features/<feature_set>/manifest.json``
+    (:mod:`store.memory`): its vectors' size, its parts in write order (file, rows) and their rows.
+    Fields a manifest has beyond these are kept in ``extra`` and written back."""
+
+    feature_set: str
+    dim: int
+    parts: list[dict[str, Any]] = field(default_factory=list)  # {"file": name, "rows": n}, in write order
+    rows: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": FEATURES_FORMAT, "manifest_version": FEATURES_MANIFEST_VERSION, "feature_set": self.feature_set,
+                "dim": self.dim, "parts": self.parts, "rows": self.rows, **self.extra}
+
+    @classmethod
+    def from_json(cls, data: Any, where: str) -> FeatureManifest:
+        """Parse and check a feature manifest; ``where`` names the file in errors. The one place a
+        0.1 manifest (:data:`OLD_FEATURES_FORMAT`) is read."""
+        if isinstance(data, dict) and data.get("format") == OLD_FEATURES_FORMAT:
+            data = dict(data, format=FEATURES_FORMAT, manifest_version=1)
+        if not isinstance(data, dict) or data.get("format") != FEATURES_FORMAT:
+            got = data.get("format") if isinstance(data, dict) else data
+            raise FeatureError(f"{where}: unknown format {got!r}, expected {FEATURES_FORMAT!r}")
+        version = data.get("manifest_version")
+        if not isinstance(version, int) or version > FEATURES_MANIFEST_VERSION:
+            raise FeatureError(f"{where}: manifest_version {version!r}: written by a newer version of realad-annotate "
+                               f"(this one reads <= {FEATURES_MANIFEST_VERSION}); upgrade it to read this feature set")
+        parts = data.get("parts")
+        if (not _is_count(data.get("dim")) or not isinstance(parts, list) or not _is_count(data.get("rows"))
+                or not all(isinstance(p, dict) and isinstance(p.get("file"), str) and _is_count(p.get("rows"))
+                           for p in parts)):
+            raise FeatureError(f"{where}: malformed feature manifest (dim, rows and parts [{{file, rows}}] are required)")
+        known = {"format", "manifest_version", "feature_set", "dim", "parts", "rows"}
+        return cls(feature_set=str(data.get("feature_set", "")), dim=int(data["dim"]), parts=[dict(p) for p in parts],
+                   rows=int(data["rows"]), extra={k: v for k, v in data.items() if k not in known})
+
+
 def _short(value: Any, width: int = 80) -> str:
     text = repr(value)
     return text if len(text) <= width else text[:width - 3] + "..."
@@ -194,6 +236,19 @@ def not_a_folder(root: str | os.PathLike) -> str:
         return f"{root} is a file, expected a store folder" if root.is_file() else \
             f"{root} is not a folder (a special file?), expected a store folder"
     return f"{root}: no such store (folder does not exist)"
+
+
+def read_feature_manifest(folder: str | os.PathLike) -> FeatureManifest | None:
+    """The manifest of the feature set in ``folder`` (``features/<feature_set>``), or None when it has
+    none yet; :class:`store.errors.FeatureError` for a manifest that cannot be read as one."""
+    path = Path(folder) / MANIFEST_NAME
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise FeatureError(f"{path}: not valid JSON ({exc})") from exc
+    return FeatureManifest.from_json(data, str(path))
 
 
 def manifest_path(root: str | os.PathLike) -> Path:

@@ -48,14 +48,11 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from store.atomic import atomic_write_bytes, atomic_write_parquet
-from store.errors import StoreError
-from store.manifest import FEATURES_DIR, FEATURES_FORMAT, FEATURES_MANIFEST_VERSION, locked
+from store.errors import FeatureError, StoreError
+from store.manifest import FEATURES_DIR, MANIFEST_NAME, FeatureManifest, locked, read_feature_manifest
 from store.reader import open_store
 from store.vectors import exact_topk, normalise_rows
 
-MANIFEST = "manifest.json"
-#: The tag a feature manifest had before it took the store manifest's style (still read).
-OLD_MANIFEST_FORMAT = "realad.features/1"
 INDEXES = ("exact", "faiss-flat", "faiss-hnsw", "faiss-ivf")
 #: Default annotation columns returned with each neighbour.
 DEFAULT_COLUMNS = ("strategy_text", "strategy_embedding", "command_onehot", "command_index",
@@ -64,11 +61,6 @@ DEFAULT_COLUMNS = ("strategy_text", "strategy_embedding", "command_onehot", "com
 ROWS_PER_ROW_GROUP = 65536
 
 _FEATURE_SET_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
-
-
-class FeatureError(StoreError, ValueError):
-    """Features or a feature set the memory buffer cannot take or read (the message names the row, key
-    or file)."""
 
 
 class FeatureDimError(FeatureError):
@@ -87,25 +79,6 @@ def _feature_dir(store_path: str | os.PathLike, feature_set: str) -> Path:
     if not isinstance(feature_set, str) or not _FEATURE_SET_RE.match(feature_set):
         raise FeatureError(f"feature_set must match {_FEATURE_SET_RE.pattern} (a folder name), got {feature_set!r}")
     return Path(store_path) / FEATURES_DIR / feature_set
-
-
-def _read_manifest(folder: Path) -> dict | None:
-    path = folder / MANIFEST
-    if not path.exists():
-        return None
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise FeatureError(f"{path}: not valid JSON ({exc})") from exc
-    if manifest.get("format") == OLD_MANIFEST_FORMAT:  # the tag style before manifest_version
-        manifest = dict(manifest, format=FEATURES_FORMAT, manifest_version=1)
-    if manifest.get("format") != FEATURES_FORMAT:
-        raise FeatureError(f"{path}: unknown format {manifest.get('format')!r}, expected {FEATURES_FORMAT!r}")
-    version = manifest.get("manifest_version")
-    if not isinstance(version, int) or version > FEATURES_MANIFEST_VERSION:
-        raise FeatureError(f"{path}: manifest_version {version!r}: written by a newer version of realad-annotate "
-                         f"(this one reads <= {FEATURES_MANIFEST_VERSION}); upgrade it to read this feature set")
-    return manifest
 
 
 def _check_features(keys: Sequence[str], features: np.ndarray, dim: int | None) -> np.ndarray:
@@ -147,12 +120,11 @@ def add_features(store_path: str | os.PathLike, keys: Sequence[str], features: n
     keys = [str(k) if isinstance(k, np.str_) else k for k in keys]
     folder = _feature_dir(store_path, feature_set)
     with locked(folder):
-        manifest = _read_manifest(folder)
-        arr = _check_features(keys, features, manifest["dim"] if manifest else None)
+        manifest = read_feature_manifest(folder)
+        arr = _check_features(keys, features, manifest.dim if manifest else None)
         n, dim = arr.shape
-        manifest = manifest or {"format": FEATURES_FORMAT, "manifest_version": FEATURES_MANIFEST_VERSION,
-                                "feature_set": feature_set, "dim": dim, "parts": [], "rows": 0}
-        name = f"part-{len(manifest['parts']) + 1:06d}-{uuid.uuid4().hex[:8]}.parquet"
+        manifest = manifest or FeatureManifest(feature_set=feature_set, dim=dim)
+        name = f"part-{len(manifest.parts) + 1:06d}-{uuid.uuid4().hex[:8]}.parquet"
         table = pa.table({
             "key": pa.array(keys, type=pa.string()),
             "features": pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), dim),
@@ -161,9 +133,9 @@ def add_features(store_path: str | os.PathLike, keys: Sequence[str], features: n
         # down for float vectors (measured here on 100k x 256: 0.56 s vs 0.90 s, same size)
         path = atomic_write_parquet(table, folder / name, compression="zstd", use_dictionary=False,
                                     row_group_size=ROWS_PER_ROW_GROUP)
-        manifest["parts"].append({"file": name, "rows": n})
-        manifest["rows"] += n
-        atomic_write_bytes(folder / MANIFEST, json.dumps(manifest, indent=1).encode())
+        manifest.parts.append({"file": name, "rows": n})
+        manifest.rows += n
+        atomic_write_bytes(folder / MANIFEST_NAME, json.dumps(manifest.to_json(), indent=1).encode())
     return path
 
 
@@ -197,10 +169,10 @@ def load_features(store_path: str | os.PathLike, feature_set: str = "default") -
     Keys are unique; for a key stored more than once, the last part's vector is kept.
     """
     folder = _feature_dir(store_path, feature_set)
-    manifest = _read_manifest(folder)
+    manifest = read_feature_manifest(folder)
     if manifest is None:
         raise FeatureSetNotFoundError(f"{folder}: no feature set {feature_set!r} (add_features writes one)")
-    keys, feats = _read_parts(folder, manifest["parts"], int(manifest["dim"]))
+    keys, feats = _read_parts(folder, manifest.parts, manifest.dim)
     pa.default_memory_pool().release_unused()  # decoded Parquet pages, else kept resident by the pool
     if pc.count_distinct(keys).as_py() != len(keys):
         # a key stored more than once: keep its last row, the original order otherwise

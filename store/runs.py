@@ -27,6 +27,8 @@ from store.manifest import RUNS_DIR
 
 #: ``kind`` of a record written by ``realad embed`` (annotate's records carry no kind).
 EMBED_KIND = "embed"
+#: Config field names of realad-annotate 0.1 -> today's (:meth:`RunRecord.from_json` renames them).
+LEGACY_CONFIG_NAMES = {"shard": "part"}
 
 
 def new_run_id() -> str:
@@ -77,9 +79,22 @@ class RunRecord:
 
     @classmethod
     def from_json(cls, run_id: str, data: dict[str, Any]) -> RunRecord:
+        """The record of ``data`` (a run record file's JSON object), typed: the dict fields are dicts
+        (empty where the file has anything else) and records of realad-annotate 0.1 read as today's
+        (their config's ``"shard": [i, n]`` is ``"part"``). The one place old records are read."""
         known = {f.name for f in fields(cls)} - {"run_id", "extra"}
-        kw = {k: v for k, v in data.items() if k in known}
-        return cls(run_id=run_id, status=str(data.get("status", "")), **{k: v for k, v in kw.items() if k != "status"},
+        kw = {k: v for k, v in data.items() if k in known and k != "status"}
+        for name in ("config", "summary"):
+            kw[name] = dict(kw[name]) if isinstance(kw.get(name), dict) else {}
+        for name in ("encoder", "backend"):
+            if name in kw and not isinstance(kw[name], dict):
+                kw[name] = None
+        config = kw["config"]
+        for old, new in LEGACY_CONFIG_NAMES.items():  # 0.1 records
+            if old in config:
+                value = config.pop(old)
+                config.setdefault(new, value)
+        return cls(run_id=run_id, status=str(data.get("status", "")), **kw,
                    extra={k: v for k, v in data.items() if k not in known})
 
     def write(self, root: str | os.PathLike) -> Path:
@@ -99,26 +114,26 @@ def read_run_record(path: str | os.PathLike) -> RunRecord:
     return RunRecord.from_json(Path(path).stem, data)
 
 
-def run_records(root: str | os.PathLike) -> Iterator[tuple[str, dict[str, Any]]]:
+def run_records(root: str | os.PathLike) -> Iterator[tuple[str, RunRecord]]:
     """(run id, record) of every readable run record, oldest file name first."""
     folder = Path(root) / RUNS_DIR
     if not folder.is_dir():
         return
     for path in sorted(folder.glob("*.json")):
         try:
-            record = json.loads(path.read_text())
+            data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             continue
-        if isinstance(record, dict):
-            yield path.stem, record
+        if isinstance(data, dict):
+            yield path.stem, RunRecord.from_json(path.stem, data)
 
 
 def encoder_folders(root: str | os.PathLike, encoder_id: str) -> list[str]:
     """Folders that run records say the encoder ``encoder_id`` was loaded from (newest run first)."""
     found: list[str] = []
     for _, record in reversed(list(run_records(root))):
-        enc = record.get("encoder")
-        path = enc.get("path") if isinstance(enc, dict) and enc.get("id") == encoder_id else None
+        enc = record.encoder
+        path = enc.get("path") if enc is not None and enc.get("id") == encoder_id else None
         if isinstance(path, str) and path not in found:
             found.append(path)
     return found
@@ -129,13 +144,13 @@ def embedding_origins(root: str | os.PathLike) -> dict[str, dict[str, Any]]:
     and ``encoder_id`` of the source, this store's ``encoder_id``, ``run_id`` and ``status``."""
     out: dict[str, dict[str, Any]] = {}
     for run_id, record in run_records(root):
-        if record.get("kind") != EMBED_KIND:
+        if record.kind != EMBED_KIND:
             continue
-        source = record.get("source") or {}
-        for new, old in (record.get("annotation_sets") or {}).items():
+        source = record.extra.get("source") or {}
+        for new, old in (record.extra.get("annotation_sets") or {}).items():
             out[new] = {"store": source.get("store"), "annotation_set": old, "source_encoder_id": source.get("encoder_id"),
-                        "encoder_id": (record.get("encoder") or {}).get("id"), "run_id": run_id,
-                        "status": record.get("status")}
+                        "encoder_id": (record.encoder or {}).get("id"), "run_id": run_id,
+                        "status": record.status}
     return out
 
 
@@ -152,16 +167,16 @@ def served_by(root: str | os.PathLike) -> dict[str, dict[str, Any]]:
     the requests it answered), from the run record's backend settings and summary."""
     out: dict[str, dict[str, Any]] = {}
     for run_id, record in run_records(root):
-        backend = record.get("backend")
-        if not isinstance(backend, dict) or not backend.get("server_kind"):
+        backend = record.backend
+        if backend is None or not backend.get("server_kind"):
             continue
-        stats = ((record.get("summary") or {}).get("backend_stats") or {}).get("servers") or {}
+        stats = (record.summary.get("backend_stats") or {}).get("servers") or {}
         servers = {url: dict(info if isinstance(info, dict) else {},
                              answered=(stats.get(url) or {}).get("answered"))
                    for url, info in (backend.get("servers") or {}).items()}
         out[run_id] = {"served_model": backend.get("served_model"), "server_kind": backend.get("server_kind"),
                        "server_version": backend.get("server_version"), "servers": servers,
-                       "status": record.get("status")}
+                       "status": record.status}
     return out
 
 

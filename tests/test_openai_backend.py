@@ -207,7 +207,7 @@ def test_run_record_and_show_name_the_served_model_kind_version_and_requests(tmp
     assert f"requests per server: {srv.url} 6 answered, 0 failed" in s.to_text()
     from store.runs import run_records
 
-    record = next(run_records(cfg.store))[1]
+    record = next(run_records(cfg.store))[1].to_json()
     assert record["backend"]["served_model"] == "Qwen/Qwen2.5-VL-7B-Instruct"
     assert record["backend"]["server_kind"] == "vllm" and record["backend"]["server_version"] == "0.11.0"
     assert "api_key" not in json_keys(record)

@@ -12,7 +12,8 @@ from store_rows import ENCODER, make_table, set_fields
 import store
 import store.manifest as layout
 from store.errors import MissingKeysError, StoreMismatchError
-from store.memory import _feature_dir, _read_manifest, add_features
+from store.manifest import read_feature_manifest
+from store.memory import _feature_dir, add_features
 from store.runs import RunRecord, read_run_record
 from store.writer import StoreWriter
 
@@ -69,10 +70,10 @@ def test_both_manifests_carry_the_same_tag_style_and_old_feature_manifests_are_r
     assert written["format"] == layout.FEATURES_FORMAT and written["manifest_version"] == 1
     old = {k: v for k, v in written.items() if k != "manifest_version"}
     (folder / "manifest.json").write_text(json.dumps(dict(old, format="realad.features/1")))
-    assert _read_manifest(folder)["rows"] == 5  # a feature set written before the change
+    assert read_feature_manifest(folder).rows == 5  # a feature set written before the change
     (folder / "manifest.json").write_text(json.dumps(dict(written, manifest_version=2)))
     with pytest.raises(ValueError, match="manifest_version 2: written by a newer version"):
-        _read_manifest(folder)
+        read_feature_manifest(folder)
 
 
 def test_run_record_round_trips_with_its_extra_fields(tmp_path):

@@ -40,7 +40,7 @@ from store.errors import StoreError
 from store.reader import Store
 from store.references import reference_path
 from store.reviews import FIELDS, store_identity
-from store.runs import run_records
+from store.runs import RunRecord, run_records
 from store.stats import store_stats
 
 #: Example frames shown per failure reason.
@@ -143,7 +143,7 @@ def _failure_keys(st: Store, set_id: str, failures: list[dict[str, Any]], seed: 
     return found
 
 
-def _runs(st: Store, set_id: str, records: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+def _runs(st: Store, set_id: str, records: dict[str, RunRecord]) -> list[dict[str, Any]]:
     """The runs whose rows are current in ``set_id``, with what their run record says."""
     runs = st.sql("SELECT run_id, count(*) AS rows, min(created_at) AS first_row, max(created_at) AS last_row "
                   f"FROM {LIGHT} WHERE annotation_set = $s GROUP BY run_id ORDER BY first_row, run_id",
@@ -151,14 +151,11 @@ def _runs(st: Store, set_id: str, records: dict[str, dict[str, Any]]) -> list[di
     for r in runs:
         for k in ("first_row", "last_row"):
             r[k] = r[k].isoformat(sep=" ", timespec="seconds") if r[k] is not None else None
-        rec = records.get(r["run_id"]) or {}
-        summary = rec.get("summary") if isinstance(rec.get("summary"), dict) else {}
-        backend = rec.get("backend") if isinstance(rec.get("backend"), dict) else {}
-        config = rec.get("config") if isinstance(rec.get("config"), dict) else {}
-        r.update(status=rec.get("status", "no run record"), elapsed_s=summary.get("elapsed_s"),
+        rec = records.get(r["run_id"])
+        summary, backend, config = (rec.summary, rec.backend or {}, rec.config) if rec is not None else ({}, {}, {})
+        r.update(status=rec.status if rec is not None else "no run record", elapsed_s=summary.get("elapsed_s"),
                  frames_per_s=summary.get("frames_per_s"), device=backend.get("device"), dtype=backend.get("dtype"),
-                 part=config.get("part", config.get("shard")),  # "shard": records written before the rename
-                 seed=config.get("seed"), source_root=config.get("root"))
+                 part=config.get("part"), seed=config.get("seed"), source_root=config.get("root"))
     return runs
 
 
