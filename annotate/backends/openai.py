@@ -33,7 +33,9 @@ a server rather than spend their retries while all are set aside; a server that 
 nothing for ``server_down_after`` seconds while failing is down, and when all are down every
 pending request gets :class:`annotate.backends.BackendUnavailable`: the run stops, keeping what
 it committed. The API key (``api_key_env`` names the variable) is sent as a bearer token and
-redacted from every message; it is in no option, setting or record.
+redacted from every message; it is in no option, setting or record. A key with a character no
+HTTP header can carry (a key file's trailing ``\r``) is refused naming the character, never
+printing the key.
 """
 from __future__ import annotations
 
@@ -251,11 +253,20 @@ class OpenAIBackend(Backend):
 
     @staticmethod
     def _read_key(env: str | None) -> str | None:
+        """The key ``env`` holds; one that no HTTP header can carry is refused naming the character
+        and where it is, never showing the key."""
         if env is None:
             return None
         key = os.environ.get(env)
         if not key:
             raise BackendError(f"--api-key-env {env}: the environment variable {env} is not set or empty")
+        names = {"\r": "a carriage return (\\r)", "\n": "a line feed (\\n)", "\t": "a tab (\\t)", " ": "a space"}
+        for i, ch in enumerate(key):
+            if not "!" <= ch <= "~":  # a bearer token is visible ASCII
+                what = names.get(ch, f"the character U+{ord(ch):04X}")
+                hint = " (a key file saved on Windows?)" if ch in "\r\n" and i == len(key) - 1 else ""
+                raise BackendError(f"--api-key-env {env}: the key holds {what} at character {i + 1} of {len(key)}"
+                                   f"{hint}, which an HTTP header cannot carry; remove it from {env}")
         return key
 
     def _redact(self, text: Any) -> str:

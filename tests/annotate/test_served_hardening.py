@@ -1,0 +1,66 @@
+"""``--backend openai`` against hostile or careless servers and inputs (issue 18, round 2).
+
+The servers here are the test's own small HTTP servers on 127.0.0.1 (tests/annotate/hostile_server.py):
+they drip their headers or bodies, never end a chunked body, echo the ``Authorization`` header in
+an error, answer a ``content`` of any JSON type or a model list of any shape. No model is needed;
+the end-to-end runs against a real ``transformers serve`` are in tests/test_serving_e2e.py.
+``result(timeout=...)`` below is a guard against a hang (a test that would otherwise never end),
+not a measurement.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+from hostile_server import HostileServer
+from PIL import Image
+
+from annotate.backends import BackendError, GenRequest, get_backend
+
+#: A key of the length real ones have (38 characters); its variable is set per test.
+KEY = "sk-realad-0123456789abcdefghijklmnopqr"
+KEY_ENV = "REALAD_TEST_HOSTILE_KEY"
+GUARD_S = 60  # a hang guard: what a fixed run finishes in a fraction of
+
+
+def _backend(*urls: str, **kw):
+    return get_backend("openai", kw.pop("model", None), servers=tuple(urls), **kw)
+
+
+def _image() -> Image.Image:
+    return Image.radial_gradient("L").resize((32, 24)).convert("RGB")
+
+
+def _ask(backend, prompt: str = "Describe the scene.") -> object:
+    """One request's outcome (the answer, or the error it ended with), within the hang guard."""
+    return backend.submit([GenRequest(backend.prepare_image(_image()), prompt)]).result(timeout=GUARD_S)[0]
+
+
+def _leaked(text: str, key: str = KEY, n: int = 8) -> bool:
+    """Whether any ``n`` consecutive characters of ``key`` are in ``text``."""
+    return any(key[i:i + n] in text for i in range(len(key) - n + 1))
+
+
+def _start_within_guard(*urls: str, **kw):
+    """Build the backend (it asks the servers GET /v1/models) in a thread, within the hang guard."""
+    pool = ThreadPoolExecutor(1)
+    try:
+        return pool.submit(_backend, *urls, **kw).result(timeout=GUARD_S)
+    finally:
+        pool.shutdown(wait=False)
+
+
+# ------------------------------------------------------------------ 17. a key that cannot be a header
+
+
+@pytest.mark.parametrize("tail,named", [("\r", "a carriage return (\\r)"), ("\n", "a line feed (\\n)"),
+                                        ("é", "the character U+00E9")])
+def test_an_api_key_with_a_character_no_header_can_carry_is_named_not_printed(monkeypatch, tail, named):
+    monkeypatch.setenv(KEY_ENV, KEY + tail)
+    with HostileServer() as srv:
+        with pytest.raises(BackendError) as e:
+            _backend(srv.url, api_key_env=KEY_ENV)
+        assert srv.received == {}
+    msg = str(e.value)
+    assert f"--api-key-env {KEY_ENV}" in msg and named in msg and f"character {len(KEY) + 1} of {len(KEY) + 1}" in msg
+    assert not _leaked(msg) and "not reachable" not in msg
