@@ -35,7 +35,9 @@ pending request gets :class:`annotate.backends.BackendUnavailable`: the run stop
 it committed. The API key (``api_key_env`` names the variable) is sent as a bearer token and
 redacted from every message; it is in no option, setting or record. A key with a character no
 HTTP header can carry (a key file's trailing ``\r``) is refused naming the character, never
-printing the key.
+printing the key. Server text reaches messages (stderr, run records, the ``error`` column, the
+report) only through :meth:`OpenAIBackend._redact`: the key, and any long prefix or suffix of it,
+redacted first, then the text cut to :data:`MESSAGE_CHARS`.
 """
 from __future__ import annotations
 
@@ -65,6 +67,10 @@ FAILS_TO_SET_ASIDE = 3
 SET_ASIDE_S, SET_ASIDE_MAX_S = 0.5, 30.0
 BACKOFF_S, BACKOFF_MAX_S, RETRY_AFTER_MAX_S = 0.5, 30.0, 120.0
 JPEG_QUALITY = 95
+#: Characters of a server's text kept in a message (after the key is redacted).
+MESSAGE_CHARS = 500
+#: Redacted pieces of the key: any prefix or suffix of at least this many characters (or the whole key).
+KEY_PIECE_CHARS = 6
 _VLLM_STRUCTURED_OUTPUTS = (0, 10, 2)  # first vLLM that takes structured_outputs: {"choice": [...]}
 
 
@@ -120,6 +126,22 @@ class RequestRejected(BackendError):
 
 class RequestFailed(BackendError):
     """A request failed on every attempt (connection errors, timeouts, 429, 5xx, malformed answers)."""
+
+
+def redact_key(text: str, key: str | None) -> str:
+    """``text`` with ``key``, and every prefix or suffix of it of at least :data:`KEY_PIECE_CHARS`
+    characters (a message the server or someone cut), shown as ``***``."""
+    if not key:
+        return text
+    text = text.replace(key, "***")
+    for n in range(len(key) - 1, min(len(key), KEY_PIECE_CHARS) - 1, -1):
+        text = text.replace(key[:n], "***").replace(key[-n:], "***")
+    return text
+
+
+def printable(text: str) -> str:
+    """``text`` as valid Unicode: lone surrogates shown as ``\\udxxx`` (every store and terminal can take it)."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
 
 
 @dataclass
@@ -269,11 +291,11 @@ class OpenAIBackend(Backend):
                                    f"{hint}, which an HTTP header cannot carry; remove it from {env}")
         return key
 
-    def _redact(self, text: Any) -> str:
-        s = " ".join(str(text).split())
-        if self._key:
-            s = s.replace(self._key, "***")
-        return s
+    def _redact(self, text: Any, limit: int = MESSAGE_CHARS) -> str:
+        """A server's (or the HTTP library's) text for a message: one line, the key redacted (whole, and
+        any long prefix or suffix of it), valid Unicode, then cut to ``limit`` characters."""
+        s = printable(redact_key(" ".join(str(text).split()), self._key))
+        return s if len(s) <= limit else s[:limit] + "..."
 
     def _sync_client(self, base_url: str):
         import openai
@@ -547,7 +569,8 @@ def _content(completion) -> str:
 
 
 def _server_message(exc) -> str:
-    """The server's own message from an error response (OpenAI ``error.message``, FastAPI ``detail``)."""
+    """The server's own message from an error response (OpenAI ``error.message``, FastAPI ``detail``),
+    whole: :meth:`OpenAIBackend._redact` redacts the key, then cuts it."""
     body = getattr(exc, "body", None)
     if isinstance(body, dict):
         err = body.get("error", body)
@@ -559,7 +582,7 @@ def _server_message(exc) -> str:
             return err
     response = getattr(exc, "response", None)
     text = getattr(response, "text", None) if response is not None else None
-    return (text or str(exc))[:500]
+    return text or str(exc)
 
 
 def _retry_after(exc) -> float | None:

@@ -16,6 +16,7 @@ from hostile_server import HostileServer
 from PIL import Image
 
 from annotate.backends import BackendError, GenRequest, get_backend
+from annotate.backends.openai import RequestFailed
 
 #: A key of the length real ones have (38 characters); its variable is set per test.
 KEY = "sk-realad-0123456789abcdefghijklmnopqr"
@@ -48,6 +49,65 @@ def _start_within_guard(*urls: str, **kw):
         return pool.submit(_backend, *urls, **kw).result(timeout=GUARD_S)
     finally:
         pool.shutdown(wait=False)
+
+
+# ------------------------------------------------------------------ 4. the key is redacted, then cut
+
+
+@pytest.mark.parametrize("echo", ["full", "prefix", "suffix"])
+def test_a_server_error_echoing_the_key_late_in_its_message_leaks_no_part_of_it(monkeypatch, echo):
+    def route(req):
+        sent = req.headers["Authorization"].removeprefix("Bearer ")
+        shown = {"full": sent, "prefix": sent[:30], "suffix": sent[-20:]}[echo]
+        # a plain-text body (no OpenAI error object): the key starts at character 463 of the message
+        req.send(500, ("x" * 436 + f" got Authorization: Bearer {shown} (bad request)").encode(), "text/plain")
+
+    monkeypatch.setenv(KEY_ENV, KEY)
+    with HostileServer({"POST /v1/chat/completions": route}) as srv:
+        b = _backend(srv.url, api_key_env=KEY_ENV, max_retries=0)
+        out = _ask(b)
+        b.close()
+    assert isinstance(out, RequestFailed) and "HTTP 500" in str(out)
+    assert "xxxx" in str(out) and not _leaked(str(out))
+
+
+def test_the_key_reaches_no_stderr_run_record_error_column_or_report(tmp_path, monkeypatch, tiny_encoder_dir):
+    from typer.testing import CliRunner
+
+    from annotate.cli import app
+
+    def echo(status):
+        def route(req):
+            req.send(status, ("y" * 436 + " got Authorization: " + req.headers["Authorization"]).encode(), "text/plain")
+        return route
+
+    monkeypatch.setenv(KEY_ENV, KEY)
+    root, store = tmp_path / "imgs", tmp_path / "store"
+    root.mkdir()
+    _image().save(root / "f0.jpg")
+    args = ["annotate", str(root), "--source", "folder", "--backend", "openai", "--api-key-env", KEY_ENV,
+            "--max-retries", "0", "--encoder", str(tiny_encoder_dir), "--store", str(store), "--quiet"]
+    runner = CliRunner()
+    with HostileServer({"GET /v1/models": echo(401)}) as srv:  # refused at start: the line on stderr
+        refused = runner.invoke(app, [*args, "--server", srv.url])
+    assert refused.exit_code == 2 and "refused the API key" in refused.output
+    assert not _leaked(refused.output)
+    with HostileServer({"POST /v1/chat/completions": echo(500)}) as srv:  # every request fails: frame errors
+        ran = runner.invoke(app, [*args, "--server", srv.url])
+    assert ran.exit_code == 1 and not _leaked(ran.output), ran.output
+    records = "".join(p.read_text() for p in (store / "runs").glob("*.json"))
+    assert "HTTP 500" in records or '"status": "finished"' in records
+    assert not _leaked(records)
+    import store as store_api
+
+    with store_api.open_store(str(store)) as st:
+        errors = st.sql("SELECT error FROM annotations").column("error").to_pylist()
+    assert errors and all("HTTP 500" in e for e in errors)
+    assert not any(_leaked(e) for e in errors)
+    report = tmp_path / "report.html"
+    shown = runner.invoke(app, ["report", str(store), "--out", str(report)])
+    assert shown.exit_code == 0, shown.output
+    assert "yyyy" in report.read_text() and not _leaked(report.read_text())
 
 
 # ------------------------------------------------------------------ 17. a key that cannot be a header
