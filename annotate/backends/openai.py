@@ -33,7 +33,9 @@ a server rather than spend their retries while all are set aside; a server that 
 nothing for ``server_down_after`` seconds while failing is down, and when all are down every
 pending request gets :class:`annotate.backends.BackendUnavailable`: the run stops, keeping what
 it committed. The API key (``api_key_env`` names the variable) is sent as a bearer token and
-redacted from every message; it is in no option, setting or record. A key with a character no
+redacted from every message; it is in no option, setting or record. A ``--server`` URL with a user
+name or password in it is refused (they would replace the bearer key on the wire and be written into
+the run record). A key with a character no
 HTTP header can carry (a key file's trailing ``\r``) is refused naming the character, never
 printing the key. Server text reaches messages (stderr, run records, the ``error`` column, the
 report) only through :meth:`OpenAIBackend._redact`: the key, and any long prefix or suffix of it,
@@ -106,8 +108,15 @@ class ServedOptions(BackendOptions):
             raise BackendError("backend 'openai' needs at least one --server URL (the /v1 base, "
                                "e.g. http://127.0.0.1:8000/v1)")
         for u in self.servers:
+            if not isinstance(u, str):
+                raise BackendError(f"--server must be a URL, got {type(u).__name__}")
             if not re.match(r"^https?://[^/\s]+", u):
-                raise BackendError(f"--server {u!r} is not an http(s) URL (give the /v1 base, e.g. http://127.0.0.1:8000/v1)")
+                raise BackendError(f"--server {redact_url(u)!r} is not an http(s) URL "
+                                   "(give the /v1 base, e.g. http://127.0.0.1:8000/v1)")
+            if redact_url(u) != u:
+                raise BackendError(f"--server {redact_url(u)}: a user name or password in the URL is not used "
+                                   "(it would replace the API key and be written into the run record); pass the "
+                                   "key with --api-key-env VAR, VAR being the environment variable that holds it")
         if self.concurrency < 1:
             raise BackendError(f"--concurrency must be >= 1, got {self.concurrency}")
         if not self.request_timeout > 0:
@@ -126,6 +135,12 @@ class RequestRejected(BackendError):
 
 class RequestFailed(BackendError):
     """A request failed on every attempt (connection errors, timeouts, 429, 5xx, malformed answers)."""
+
+
+def redact_url(url: str) -> str:
+    """``url`` with its user info (``user:password@``), if any, shown as ``***@``."""
+    m = re.match(r"^([A-Za-z][A-Za-z0-9+.-]*://)([^/?#]*@)", url)
+    return url if m is None else m.group(1) + "***@" + url[m.end():]
 
 
 def redact_key(text: str, key: str | None) -> str:

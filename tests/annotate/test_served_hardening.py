@@ -110,6 +110,30 @@ def test_the_key_reaches_no_stderr_run_record_error_column_or_report(tmp_path, m
     assert "yyyy" in report.read_text() and not _leaked(report.read_text())
 
 
+# ------------------------------------------------------------------ 5. user info in server URLs
+
+
+def test_a_password_in_a_server_url_is_refused_and_never_shown(tmp_path, tiny_encoder_dir):
+    from typer.testing import CliRunner
+
+    from annotate.cli import app
+
+    with HostileServer() as srv:
+        url = srv.url.replace("http://", "http://alice:SECRET-PW@")
+        with pytest.raises(BackendError, match="--api-key-env") as e:
+            _backend(url)
+        assert "SECRET-PW" not in str(e.value) and "alice" not in str(e.value) and "\n" not in str(e.value)
+        root = tmp_path / "imgs"
+        root.mkdir()
+        _image().save(root / "f0.jpg")
+        got = CliRunner().invoke(app, ["annotate", str(root), "--source", "folder", "--backend", "openai",
+                                       "--server", url, "--encoder", str(tiny_encoder_dir),
+                                       "--store", str(tmp_path / "store"), "--quiet"])
+        assert srv.received == {}  # refused before anything is sent
+    assert got.exit_code == 2 and "SECRET-PW" not in got.output and "--api-key-env" in got.output
+    assert not (tmp_path / "store" / "runs").exists()
+
+
 # ------------------------------------------------------------------ 17. a key that cannot be a header
 
 
