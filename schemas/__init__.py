@@ -17,6 +17,7 @@ from schemas.annotation import (
     rows_to_table,
     schema_embedding_dim,
     set_identity,
+    unicode_problem,
 )
 from schemas.commands import (
     ALL_COMBINATIONS,

@@ -159,6 +159,18 @@ _DEFAULTS: dict[str, Any] = {
 }
 
 
+def unicode_problem(text: str) -> str | None:
+    """Why ``text`` cannot go into a string column (Arrow strings are UTF-8), or None when it can: a lone
+    surrogate, which JSON's ``"\\ud800"`` and a file name that is not UTF-8 decode to in Python. A
+    reader refuses such text when it reads it, naming where; the store's writer would fail on the
+    whole shard, losing its good rows with it."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        return f"not valid Unicode (a lone surrogate, U+{ord(text[exc.start]):04X}, at character {exc.start + 1})"
+    return None
+
+
 def _fixed_list(values: list, dim: int, dtype, name: str) -> pa.Array:
     """Build a fixed-size list array from rows of vectors (or None), checking each row's size."""
     n = len(values)

@@ -301,7 +301,7 @@ def test_manifest_errors(tmp_path, fmt):
                                                          dict(ROWS[1], image_path="y.jpg")]
     with pytest.raises(SourceError, match="duplicate keys 'f1', 'f0'"):
         open_source("manifest", write_manifest(tmp_path / f"b.{fmt}", dup, fmt))
-    with pytest.raises(SourceError, match="row 3: image_path must be a non-empty string"):
+    with pytest.raises(SourceError, match="(row|line) 3: image_path must be a non-empty string"):
         open_source("manifest", write_manifest(tmp_path / f"c.{fmt}", ROWS, fmt))
 
 

@@ -39,7 +39,9 @@ the run record). A key with a character no
 HTTP header can carry (a key file's trailing ``\r``) is refused naming the character, never
 printing the key. Server text reaches messages (stderr, run records, the ``error`` column, the
 report) only through :meth:`OpenAIBackend._redact`: the key, and any long prefix or suffix of it,
-redacted first, then the text cut to :data:`MESSAGE_CHARS`.
+redacted first, then the text cut to :data:`MESSAGE_CHARS`. An answer whose ``content`` is not a
+string, or holds a lone surrogate (text no store can write), is a malformed answer: retried, then
+the frame's error.
 """
 from __future__ import annotations
 
@@ -135,6 +137,10 @@ class RequestRejected(BackendError):
 
 class RequestFailed(BackendError):
     """A request failed on every attempt (connection errors, timeouts, 429, 5xx, malformed answers)."""
+
+
+class MalformedAnswer(ValueError):
+    """An answer no store may keep: too long, compressed, not JSON, or its content not text."""
 
 
 def redact_url(url: str) -> str:
@@ -536,6 +542,9 @@ class OpenAIBackend(Backend):
             try:
                 completion = await self._client(server).chat.completions.create(**body, extra_body=extra or None)
                 content = _content(completion)
+            except MalformedAnswer as exc:
+                last = f"malformed answer from {server.url}: {self._redact(exc)}"
+                server.note_failure(last)
             except openai.APIStatusError as exc:
                 status, msg = exc.status_code, self._redact(_server_message(exc))
                 if status in (401, 403):
@@ -573,14 +582,28 @@ class OpenAIBackend(Backend):
 
 
 def _content(completion) -> str:
-    """The answer text of a chat completion; a response without one is malformed (retried)."""
+    """The answer text of a chat completion; a response without one, or whose content is not a string of
+    valid Unicode, is malformed (retried)."""
     choices = getattr(completion, "choices", None)
-    if not choices:
-        raise ValueError("the response has no choices")
-    content = choices[0].message.content
+    if not choices or not isinstance(choices, list):
+        raise MalformedAnswer("the response has no choices")
+    message = getattr(choices[0], "message", None)
+    content = getattr(message, "content", None)
     if content is None:
-        raise ValueError("the response's message has no content")
+        raise MalformedAnswer("the response's message has no content")
+    if not isinstance(content, str):
+        raise MalformedAnswer(f"the response's content is {_a(content)}, not a string")
+    bad = schemas.unicode_problem(content)
+    if bad:
+        raise MalformedAnswer(f"the response's content is {bad}")
     return content
+
+
+def _a(value: Any) -> str:
+    """``value``'s JSON type for a message: "an int", "a list", ..."""
+    name = {"bool": "bool", "int": "int", "float": "float", "str": "str", "list": "list", "dict": "object",
+            "NoneType": "null"}.get(type(value).__name__, type(value).__name__)
+    return ("an " if name[0] in "aeiou" else "a ") + name
 
 
 def _server_message(exc) -> str:
@@ -616,4 +639,4 @@ def _retry_after(exc) -> float | None:
             return None
 
 
-__all__ = ["EncodedImage", "OpenAIBackend", "RequestFailed", "RequestRejected", "SERVER_KINDS", "ServedOptions"]
+__all__ = ["EncodedImage", "MalformedAnswer", "OpenAIBackend", "RequestFailed", "RequestRejected", "SERVER_KINDS", "ServedOptions"]

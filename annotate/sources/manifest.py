@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import schemas
 from annotate.sources.base import Frame, Source, SourceError, json_objects
 
 REQUIRED = ("key", "image_path")
@@ -41,7 +42,7 @@ class ManifestSource(Source):
         if missing:
             raise SourceError(f"{self.root}: manifest lacks column(s) {', '.join(missing)} "
                               f"(has: {', '.join(columns) or 'none'})")
-        self.rows = [_check_row(self.root, number, row) for number, row in enumerate(rows, start=1)]
+        self.rows = [_check_row(self.root, where, row) for where, row in rows]
         duplicates = [k for k, n in Counter(r["key"] for r in self.rows).items() if n > 1]
         if duplicates:
             shown = ", ".join(repr(k) for k in duplicates[:10])
@@ -55,18 +56,27 @@ class ManifestSource(Source):
             yield self._frame(row["key"], os.path.join(base, row["image_path"]), meta)
 
 
-def _check_row(path: os.PathLike, number: int, row: dict[str, Any]) -> dict[str, Any]:
-    """A row whose key and image_path are non-empty strings (integer keys are accepted as their text)."""
+def _check_row(path: os.PathLike, where: str, row: dict[str, Any]) -> dict[str, Any]:
+    """A row whose key and image_path are non-empty strings of valid Unicode (integer keys are accepted as
+    their text); ``where`` names the row in an error (``row 2``; in a JSON-lines file its line, ``line 3``).
+    A lone surrogate (JSON's ``"\\ud800"``) is refused here (:func:`schemas.unicode_problem`)."""
     for column in REQUIRED:
         value = row.get(column)
         if isinstance(value, int) and not isinstance(value, bool) and column == "key":
             row[column] = value = str(value)
         if not isinstance(value, str) or not value:
-            raise SourceError(f"{path}: row {number}: {column} must be a non-empty string, got {value!r}")
+            raise SourceError(f"{path}: {where}: {column} must be a non-empty string, got {value!r}")
+        bad = schemas.unicode_problem(value)
+        if bad:
+            raise SourceError(f"{path}: {where}: {column} is {bad}")
     return row
 
 
-def _read_csv(path: os.PathLike) -> tuple[list[dict[str, Any]], list[str]]:
+def _numbered(rows: list[dict[str, Any]]) -> list[tuple[str, dict[str, Any]]]:
+    return [(f"row {number}", row) for number, row in enumerate(rows, start=1)]
+
+
+def _read_csv(path: os.PathLike) -> tuple[list[tuple[str, dict[str, Any]]], list[str]]:
     """Rows of a UTF-8 CSV (with or without the byte-order mark spreadsheets write); a row whose number of
     fields differs from the header's is an error naming its line (its columns would be shifted)."""
     with _text(path) as f:
@@ -80,28 +90,28 @@ def _read_csv(path: os.PathLike) -> tuple[list[dict[str, Any]], list[str]]:
                 raise SourceError(f"{path}: line {reader.line_num}: {found} field(s), the header has "
                                   f"{len(columns)} (a value with an unquoted comma?)")
             rows.append(row)
-        return rows, columns
+        return _numbered(rows), columns
 
 
-def _read_jsonl(path: os.PathLike) -> tuple[list[dict[str, Any]], list[str]]:
-    rows: list[dict[str, Any]] = []
+def _read_jsonl(path: os.PathLike) -> tuple[list[tuple[str, dict[str, Any]]], list[str]]:
+    rows: list[tuple[str, dict[str, Any]]] = []
     columns: dict[str, None] = {}
     with _text(path) as f:
-        for _, row in json_objects(f, path, SourceError):
-            rows.append(row)
+        for line_no, row in json_objects(f, path, SourceError):
+            rows.append((f"line {line_no}", row))
             columns.update(dict.fromkeys(row))
     # Columns are the union over rows; a row that lacks a required one is named by _check_row.
     return rows, list(columns)
 
 
-def _read_parquet(path: os.PathLike) -> tuple[list[dict[str, Any]], list[str]]:
+def _read_parquet(path: os.PathLike) -> tuple[list[tuple[str, dict[str, Any]]], list[str]]:
     import pyarrow.parquet as pq
 
     try:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises several types for a corrupt or non-Parquet file
         raise SourceError(f"{path}: cannot read Parquet ({exc})") from None
-    return table.to_pylist(), table.column_names
+    return _numbered(table.to_pylist()), table.column_names
 
 
 @contextmanager

@@ -9,10 +9,11 @@ not a measurement.
 """
 from __future__ import annotations
 
+import json
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from hostile_server import HostileServer
+from hostile_server import STRATEGY, HostileServer, completion
 from PIL import Image
 
 from annotate.backends import BackendError, GenRequest, get_backend
@@ -132,6 +133,74 @@ def test_a_password_in_a_server_url_is_refused_and_never_shown(tmp_path, tiny_en
         assert srv.received == {}  # refused before anything is sent
     assert got.exit_code == 2 and "SECRET-PW" not in got.output and "--api-key-env" in got.output
     assert not (tmp_path / "store" / "runs").exists()
+
+
+# ------------------------------------------------------------------ 12, 13. answers that are not text
+
+
+@pytest.mark.parametrize("content", [123, ["When driving"], {"text": "When driving"}, True],
+                         ids=["int", "list", "object", "bool"])
+def test_a_content_that_is_not_a_string_is_a_malformed_answer(content):
+    with HostileServer({"POST /v1/chat/completions": lambda req: req.send_json(200, completion(content))}) as srv:
+        b = _backend(srv.url, max_retries=1)
+        out = _ask(b)
+        b.close()
+        assert srv.received["POST /v1/chat/completions"] == 2
+    assert isinstance(out, RequestFailed) and "not a string" in str(out), out
+
+
+def test_an_answer_with_a_lone_surrogate_is_a_malformed_answer():
+    raw = json.dumps(completion("When driving in the current scenario: ok")).replace("ok", "\\ud800 ok").encode()
+    with HostileServer({"POST /v1/chat/completions": lambda req: req.send(200, raw)}) as srv:
+        b = _backend(srv.url, max_retries=1)
+        out = _ask(b)
+        b.close()
+        assert srv.received["POST /v1/chat/completions"] == 2
+    assert isinstance(out, RequestFailed) and "lone surrogate" in str(out), out
+    str(out).encode("utf-8")  # the error itself is valid text (it goes into the error column)
+
+
+@pytest.mark.parametrize("bad", ["int", "surrogate"])
+def test_an_answer_that_is_not_text_is_the_frames_error_and_the_run_finishes(tmp_path, tiny_encoder_dir, bad):
+    from annotate.encoder import load_encoder
+    from annotate.engine import AnnotateConfig, run_annotate
+    from store.runs import run_records
+
+    def route(req):  # the strategy is valid text; the command is an int, or the strategy holds a lone surrogate
+        if bad == "int":
+            req.send_json(200, completion(123 if "Command Types" in req.prompt() else STRATEGY))
+        else:
+            req.send(200, json.dumps(completion(STRATEGY)).replace("road", "ro\\udc80ad").encode())
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    for i in range(2):
+        _image().save(root / f"f{i}.jpg")
+    with HostileServer({"POST /v1/chat/completions": route}) as srv:
+        cfg = AnnotateConfig(root=str(root), store=str(tmp_path / "st"), model=None, source="folder", backend="openai",
+                             progress=False, backend_options={"servers": (srv.url,), "max_retries": 0})
+        s = run_annotate(cfg, encoder=load_encoder(str(tiny_encoder_dir)))
+    assert s.processed == 2 and s.data_errors == 2
+    assert next(run_records(cfg.store))[1]["status"] == "finished"
+    import store as store_api
+
+    with store_api.open_store(cfg.store) as st:
+        rows = st.sql("SELECT key, error FROM annotations ORDER BY key").to_pylist()
+    assert [r["key"] for r in rows] == ["f0", "f1"] and all("malformed answer" in r["error"] for r in rows)
+
+
+def test_a_manifest_key_with_a_lone_surrogate_is_refused_naming_its_line(tmp_path):
+    from annotate.sources import SourceError, open_source
+
+    img = tmp_path / "a.jpg"
+    _image().save(img)
+    manifest = tmp_path / "frames.jsonl"
+    manifest.write_text('{"key": "good", "image_path": "a.jpg"}\n\n{"key": "bad\\ud800", "image_path": "a.jpg"}\n')
+    with pytest.raises(SourceError, match=r"frames.jsonl: line 3: key is not valid Unicode \(a lone surrogate"):
+        open_source("manifest", str(manifest))
+    manifest.write_text('{"key": "k", "image_path": "a\\udfff.jpg"}\n')
+    with pytest.raises(SourceError, match=r"line 1: image_path is not valid Unicode"):
+        open_source("manifest", str(manifest))
 
 
 # ------------------------------------------------------------------ 17. a key that cannot be a header
