@@ -35,19 +35,26 @@ pending request gets :class:`annotate.backends.BackendUnavailable`: the run stop
 it committed. The API key (``api_key_env`` names the variable) is sent as a bearer token and
 redacted from every message; it is in no option, setting or record. A ``--server`` URL with a user
 name or password in it is refused (they would replace the bearer key on the wire and be written into
-the run record). A key with a character no
-HTTP header can carry (a key file's trailing ``\r``) is refused naming the character, never
-printing the key. Server text reaches messages (stderr, run records, the ``error`` column, the
-report) only through :meth:`OpenAIBackend._redact`: the key, and any long prefix or suffix of it,
-redacted first, then the text cut to :data:`MESSAGE_CHARS`. An answer whose ``content`` is not a
-string, or holds a lone surrogate (text no store can write), is a malformed answer: retried, then
-the frame's error.
+the run record); a key with a character no HTTP header can carry (a key file's trailing ``\r``) is
+refused naming the character, never printing the key.
+
+Bounds, whatever a server does: ``request_timeout`` is a wall-clock deadline for a whole request
+(connection, headers and body; also for the start's ``GET /v1/models``), so a server that drips its
+answer a byte at a time cannot hold a request longer; an answer may be ``max_answer_bytes`` long at
+most (the model list: :data:`MODELS_MAX_BYTES`), read as it comes, so an endless body is cut there;
+compressed answers are refused (the client asks for ``identity``: a compressed body would be read
+past the cap by its decoder). Too long, compressed, not JSON, a ``content`` that is not a string or
+holds a lone surrogate (text no store can write): a malformed answer, retried, then the frame's
+error. Server text reaches messages (stderr, run records, the ``error`` column, the report) only
+through :meth:`OpenAIBackend._redact`: the key, and any long prefix or suffix of it, redacted first,
+then the text cut to :data:`MESSAGE_CHARS`.
 """
 from __future__ import annotations
 
 import asyncio
 import base64
 import io
+import json
 import math
 import os
 import random
@@ -73,6 +80,10 @@ BACKOFF_S, BACKOFF_MAX_S, RETRY_AFTER_MAX_S = 0.5, 30.0, 120.0
 JPEG_QUALITY = 95
 #: Characters of a server's text kept in a message (after the key is redacted).
 MESSAGE_CHARS = 500
+#: Bytes of a ``GET /v1/models`` (or ``/version``) answer read at most (300,000 models fit).
+MODELS_MAX_BYTES = 64 << 20
+#: Model names shown in a message at most (a server may list thousands).
+NAMES_SHOWN = 10
 #: Redacted pieces of the key: any prefix or suffix of at least this many characters (or the whole key).
 KEY_PIECE_CHARS = 6
 _VLLM_STRUCTURED_OUTPUTS = (0, 10, 2)  # first vLLM that takes structured_outputs: {"choice": [...]}
@@ -93,6 +104,8 @@ class ServedOptions(BackendOptions):
         server_kind: --backend openai: vllm | sglang | lmdeploy | transformers | generic (default: detected).
         server_down_after: --backend openai: seconds a failing server may answer nothing before it counts
             as down (all down: the run stops).
+        max_answer_bytes: --backend openai: bytes one answer may have (1 MiB); a longer one is a malformed
+            answer (retried, then the frame's error).
     """
 
     servers: tuple[str, ...] = ()
@@ -102,6 +115,7 @@ class ServedOptions(BackendOptions):
     max_retries: int = 5
     server_kind: str | None = None
     server_down_after: float = 20.0
+    max_answer_bytes: int = 1 << 20
 
     def __post_init__(self) -> None:
         """The common checks, then the served ones (one line naming the flag)."""
@@ -119,6 +133,8 @@ class ServedOptions(BackendOptions):
                 raise BackendError(f"--server {redact_url(u)}: a user name or password in the URL is not used "
                                    "(it would replace the API key and be written into the run record); pass the "
                                    "key with --api-key-env VAR, VAR being the environment variable that holds it")
+        if self.max_answer_bytes < 1024:
+            raise BackendError(f"--max-answer-bytes must be >= 1024, got {self.max_answer_bytes}")
         if self.concurrency < 1:
             raise BackendError(f"--concurrency must be >= 1, got {self.concurrency}")
         if not self.request_timeout > 0:
@@ -163,6 +179,53 @@ def redact_key(text: str, key: str | None) -> str:
 def printable(text: str) -> str:
     """``text`` as valid Unicode: lone surrogates shown as ``\\udxxx`` (every store and terminal can take it)."""
     return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _http_library():
+    """The HTTP library the installed openai SDK is built on (``httpx2`` in recent releases, ``httpx`` before)."""
+    import importlib
+
+    import openai
+
+    for klass in openai.DefaultAsyncHttpxClient.__mro__:
+        if klass.__name__ == "AsyncClient":
+            return importlib.import_module(klass.__module__.partition(".")[0])
+    raise BackendError(f"openai {openai.__version__}: cannot tell which HTTP library it uses")
+
+
+def _http_client(max_bytes: int, bound: str):
+    """An HTTP client for the openai SDK whose every answer is read ``max_bytes`` at most (a longer
+    one raises :class:`MalformedAnswer` as it arrives; ``bound`` names the limit), asking for no
+    compression and refusing it."""
+    import openai
+
+    http = _http_library()
+
+    class Capped(http.AsyncByteStream):
+        def __init__(self, inner) -> None:
+            self.inner = inner
+
+        async def __aiter__(self):
+            n = 0
+            async for chunk in self.inner:
+                n += len(chunk)
+                if n > max_bytes:
+                    raise MalformedAnswer(f"the answer is more than {max_bytes} bytes long ({bound})")
+                yield chunk
+
+        async def aclose(self) -> None:
+            await self.inner.aclose()
+
+    async def cap(response) -> None:
+        encoding = response.headers.get("content-encoding", "identity").strip().lower()
+        if encoding not in ("", "identity"):
+            raise MalformedAnswer(f"the answer is compressed ({encoding}) although the request asked for none")
+        length = response.headers.get("content-length", "")
+        if length.isdigit() and int(length) > max_bytes:
+            raise MalformedAnswer(f"the answer announces {int(length)} bytes, more than {max_bytes} bytes ({bound})")
+        response.stream = Capped(response.stream)
+
+    return openai.DefaultAsyncHttpxClient(headers={"Accept-Encoding": "identity"}, event_hooks={"response": [cap]})
 
 
 @dataclass
@@ -267,30 +330,37 @@ class OpenAIBackend(Backend):
         super().__init__(model_id or "", model_path, options)  # type: ignore[arg-type]
         self.options: ServedOptions = options
         self._key = self._read_key(options.api_key_env)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._released: asyncio.Event | None = None  # set whenever a request finishes (a server has room)
+        self._rng = random.Random()
+        self.servers: list[_Server] = []
         urls = [u.rstrip("/") for u in options.servers]
-        probed = [self._probe(u) for u in urls]
-        self.model_id = self._pick_model(model_id, probed)
-        kinds = {self._kind(u, entries, self.model_id, options.server_kind) for u, entries in zip(urls, probed)}
-        if len(kinds) > 1:
-            raise BackendError(f"the servers are of different kinds ({', '.join(sorted(kinds))}); "
-                               "one run uses one kind (its decoding is part of the annotation set)")
-        kind = kinds.pop()
-        self.servers = [_Server(i, u, kind, self._version(u, kind), options.concurrency) for i, u in enumerate(urls)]
+        try:  # the start asks on the event loop too: under the same deadline and size bound as requests
+            probed = [self._run(self._probe(u)) for u in urls]
+            self.model_id = self._pick_model(model_id, probed)
+            kinds = {self._kind(u, entries, self.model_id, options.server_kind) for u, entries in zip(urls, probed)}
+            if len(kinds) > 1:
+                raise BackendError(f"the servers are of different kinds ({', '.join(sorted(kinds))}); "
+                                   "one run uses one kind (its decoding is part of the annotation set)")
+            kind = kinds.pop()
+            self.servers = [_Server(i, u, kind, self._run(self._version(u, kind)), options.concurrency)
+                            for i, u in enumerate(urls)]
+        except BaseException:
+            self.close()
+            raise
         self.server_kind = kind
         self.supports_constrained = self.servers[0].constrain_fields is not None  # type: ignore[misc]
         self.cannot_constrain_reason = None if self.supports_constrained else (
             f"{kind} servers cannot constrain decoding to the 81 command answers (vLLM and SGLang can; "
             f"--server-kind names the kind when it is not detected)")
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
-        self._released: asyncio.Event | None = None  # set whenever a request finishes (a server has room)
-        self._rng = random.Random()
         versions = sorted({s.version for s in self.servers if s.version})
         self.settings.update(
             served_model=self.model_id, server_kind=kind, server_version=versions[0] if len(versions) == 1 else versions or None,
             servers={s.url: {"kind": s.kind, "version": s.version} for s in self.servers},
             concurrency=options.concurrency, request_timeout=options.request_timeout, max_retries=options.max_retries,
-            constrained_dialect=self._dialect_name(), api_key_env=options.api_key_env)
+            max_answer_bytes=options.max_answer_bytes, constrained_dialect=self._dialect_name(),
+            api_key_env=options.api_key_env)
 
     # -- start: options, key, probes ------------------------------------------------------------
 
@@ -318,21 +388,42 @@ class OpenAIBackend(Backend):
         s = printable(redact_key(" ".join(str(text).split()), self._key))
         return s if len(s) <= limit else s[:limit] + "..."
 
-    def _sync_client(self, base_url: str):
+    def _run(self, coro):
+        """Run ``coro`` on the backend's event loop thread and wait for its result (the start's probes)."""
+        return asyncio.run_coroutine_threadsafe(coro, self._ensure_loop()).result()
+
+    def _probe_client(self, base_url: str):
         import openai
 
         # an explicit key always (never the SDK's OPENAI_API_KEY fallback); "EMPTY" when none, as vLLM expects
-        return openai.OpenAI(base_url=base_url, api_key=self._key or "EMPTY", max_retries=0,
-                             timeout=min(10.0, self.options.request_timeout))
+        return openai.AsyncOpenAI(base_url=base_url, api_key=self._key or "EMPTY", max_retries=0,
+                                  timeout=self._probe_timeout,
+                                  http_client=_http_client(MODELS_MAX_BYTES, "the bound on a model list"))
 
-    def _probe(self, url: str) -> list[dict]:
-        """``GET /v1/models`` of ``url``: its model entries (dicts); a clear error when it cannot."""
+    @property
+    def _probe_timeout(self) -> float:
+        return min(10.0, self.options.request_timeout)
+
+    async def _get_json(self, base_url: str, path: str) -> Any:
+        """The JSON of ``GET base_url + path``, within the probe deadline; the SDK's errors, MalformedAnswer
+        (too long, not JSON) or asyncio.TimeoutError."""
+        async with self._probe_client(base_url) as client:
+            try:
+                response = await asyncio.wait_for(client.get(path, cast_to=_http_library().Response),
+                                                  self._probe_timeout)
+            except Exception as exc:
+                raise _malformed(exc) or exc from None
+            try:
+                return json.loads(response.content)
+            except (ValueError, RecursionError):
+                raise MalformedAnswer(f"not JSON: {self._redact(response.content[:60], 60)}") from None
+
+    async def _probe(self, url: str) -> list[dict]:
+        """``GET /v1/models`` of ``url``: its model entries (dicts); one clear line when it cannot."""
         import openai
 
         try:
-            with self._sync_client(url) as client:
-                page = client.models.list()
-                return [m.to_dict() if hasattr(m, "to_dict") else dict(m) for m in page.data]
+            listed = await self._get_json(url, "/models")
         except openai.APIStatusError as exc:
             if exc.status_code in (401, 403):
                 raise BackendError(f"server {url} refused the API key: HTTP {exc.status_code} "
@@ -340,18 +431,29 @@ class OpenAIBackend(Backend):
             raise BackendError(f"server {url} answered HTTP {exc.status_code} to GET /models "
                                f"({self._redact(_server_message(exc))}); is it the /v1 base of an "
                                "OpenAI-compatible server?") from None
+        except asyncio.TimeoutError:
+            raise BackendError(f"server {url} did not answer GET /models within {self._probe_timeout:g} s "
+                               "(--request-timeout); is it running, and is this its /v1 base?") from None
         except openai.APIError as exc:
             raise BackendError(f"server {url} is not reachable ({type(exc).__name__}: {self._redact(exc)}); "
                                "is it running, and is this its /v1 base?") from None
+        except MalformedAnswer as exc:
+            raise BackendError(f"server {url} answered GET /models with no model list ({exc}); is it the /v1 "
+                               "base of an OpenAI-compatible server?") from None
+        why = _model_list_problem(listed)
+        if why:
+            raise BackendError(f"server {url} answered GET /models with no model list ({why}); is it the /v1 base "
+                               "of an OpenAI-compatible server?")
+        return listed["data"]
 
     @staticmethod
     def _pick_model(model: str | None, probed: list[list[dict]]) -> str:
-        listed = [[str(e.get("id")) for e in entries] for entries in probed]
+        listed = [list(dict.fromkeys(e["id"] for e in entries)) for entries in probed]  # an id listed twice is one
         if model is not None:
             for names in listed:
                 if model not in names:
-                    raise BackendError(f"model {model!r} is not served (the server lists: "
-                                       f"{', '.join(names) or 'nothing'}); --model is the served model name")
+                    raise BackendError(f"model {printable(model)!r} is not served (the server lists: "
+                                       f"{_names(names)}); --model is the served model name")
             return model
         common = set(listed[0]).intersection(*listed[1:]) if listed else set()
         if len(common) == 1 and all(len(n) == 1 for n in listed):
@@ -359,14 +461,13 @@ class OpenAIBackend(Backend):
         everything = sorted({n for names in listed for n in names})
         if not everything:
             raise BackendError("the server lists no model (GET /v1/models is empty)")
-        raise BackendError(f"the servers list several models ({', '.join(everything)}); "
-                           "choose one with --model NAME")
+        raise BackendError(f"the servers list several models ({_names(everything)}); choose one with --model NAME")
 
     @staticmethod
     def _kind(url: str, entries: list[dict], model: str, given: str | None) -> str:
         if given is not None:
             return given
-        entry = next((e for e in entries if str(e.get("id")) == model), {})
+        entry = next((e for e in entries if e["id"] == model), {})
         owner = str(entry.get("owned_by") or "").lower()
         if owner in ("vllm", "sglang", "lmdeploy"):
             return owner
@@ -374,17 +475,17 @@ class OpenAIBackend(Backend):
             return "transformers"
         return "generic"
 
-    def _version(self, url: str, kind: str) -> str | None:
+    async def _version(self, url: str, kind: str) -> str | None:
         """The server's version where it tells (vLLM, SGLang: ``GET /version`` beside ``/v1``)."""
         if kind not in ("vllm", "sglang"):
             return None
         root = re.sub(r"/v1/?$", "", url)
         try:
-            with self._sync_client(root) as client:
-                got = client.get("/version", cast_to=object)
+            got = await self._get_json(root, "/version")
         except Exception:  # noqa: BLE001 - the version is provenance, not a requirement
             return None
-        return str(got.get("version")) if isinstance(got, dict) and got.get("version") else None
+        version = got.get("version") if isinstance(got, dict) else None
+        return printable(str(version))[:100] if version else None
 
     def _dialect_name(self) -> str | None:
         fields = self.servers[0].constrain_fields
@@ -478,8 +579,9 @@ class OpenAIBackend(Backend):
         if server.client is None:
             import openai
 
-            server.client = openai.AsyncOpenAI(base_url=server.url, api_key=self._key or "EMPTY", max_retries=0,
-                                               timeout=self.options.request_timeout)
+            server.client = openai.AsyncOpenAI(
+                base_url=server.url, api_key=self._key or "EMPTY", max_retries=0, timeout=self.options.request_timeout,
+                http_client=_http_client(self.options.max_answer_bytes, "--max-answer-bytes"))
         return server.client
 
     async def _answer_all(self, requests: list[GenRequest]) -> list[str | BaseException]:
@@ -540,10 +642,20 @@ class OpenAIBackend(Backend):
             if attempt:
                 server.retried += 1
             try:
-                completion = await self._client(server).chat.completions.create(**body, extra_body=extra or None)
+                try:  # the deadline bounds the whole request: the SDK's timeout is per read
+                    completion = await asyncio.wait_for(
+                        self._client(server).chat.completions.create(**body, extra_body=extra or None),
+                        self.options.request_timeout)
+                except Exception as exc:
+                    raise _malformed(exc) or exc from None
                 content = _content(completion)
             except MalformedAnswer as exc:
                 last = f"malformed answer from {server.url}: {self._redact(exc)}"
+                server.note_failure(last)
+            except asyncio.TimeoutError:
+                last = (f"timeout from {server.url}: no whole answer within {self.options.request_timeout:g} s "
+                        "(--request-timeout)")
+                server.timed_out()
                 server.note_failure(last)
             except openai.APIStatusError as exc:
                 status, msg = exc.status_code, self._redact(_server_message(exc))
@@ -599,11 +711,49 @@ def _content(completion) -> str:
     return content
 
 
+def _malformed(exc: BaseException) -> MalformedAnswer | None:
+    """The MalformedAnswer ``exc`` is, or was raised from (the SDK may wrap what its HTTP client raised)."""
+    while exc is not None:
+        if isinstance(exc, MalformedAnswer):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def _a(value: Any) -> str:
     """``value``'s JSON type for a message: "an int", "a list", ..."""
     name = {"bool": "bool", "int": "int", "float": "float", "str": "str", "list": "list", "dict": "object",
             "NoneType": "null"}.get(type(value).__name__, type(value).__name__)
     return ("an " if name[0] in "aeiou" else "a ") + name
+
+
+def _model_list_problem(listed: Any) -> str | None:
+    """Why a ``GET /v1/models`` answer is not a model list (``{"data": [{"id": str}, ...]}``), or None."""
+    if not isinstance(listed, dict):
+        return f"{_a(listed)}, not an object with \"data\""
+    if "data" not in listed:
+        return 'no "data" in it'
+    data = listed["data"]
+    if not isinstance(data, list):
+        return f'its "data" is {_a(data)}, not a list'
+    for i, entry in enumerate(data):
+        if not isinstance(entry, dict):
+            return f'entry {i} of "data" is {_a(entry)}, not an object with an "id"'
+        name = entry.get("id")
+        if not isinstance(name, str) or not name:
+            return f'entry {i} of "data" has an "id" that is not a non-empty string ({_a(name)})'
+        bad = schemas.unicode_problem(name)
+        if bad:
+            return f'entry {i} of "data" has an "id" that is {bad}'
+    return None
+
+
+def _names(names: Sequence[str]) -> str:
+    """Model names for a message: the first :data:`NAMES_SHOWN` (each cut to 100 characters), then how
+    many more."""
+    shown = ", ".join(printable(n if len(n) <= 100 else n[:100] + "...") for n in names[:NAMES_SHOWN])
+    more = len(names) - NAMES_SHOWN
+    return (shown or "nothing") + (f", ... and {more} more" if more > 0 else "")
 
 
 def _server_message(exc) -> str:
@@ -639,4 +789,5 @@ def _retry_after(exc) -> float | None:
             return None
 
 
-__all__ = ["EncodedImage", "MalformedAnswer", "OpenAIBackend", "RequestFailed", "RequestRejected", "SERVER_KINDS", "ServedOptions"]
+__all__ = ["EncodedImage", "MalformedAnswer", "OpenAIBackend", "RequestFailed", "RequestRejected", "SERVER_KINDS",
+           "ServedOptions", "printable", "redact_key", "redact_url"]

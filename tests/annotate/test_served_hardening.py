@@ -13,7 +13,7 @@ import json
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from hostile_server import STRATEGY, HostileServer, completion
+from hostile_server import MODEL, STRATEGY, HostileServer, completion, models
 from PIL import Image
 
 from annotate.backends import BackendError, GenRequest, get_backend
@@ -135,6 +135,106 @@ def test_a_password_in_a_server_url_is_refused_and_never_shown(tmp_path, tiny_en
     assert not (tmp_path / "store" / "runs").exists()
 
 
+# ------------------------------------------------------------------ 9. a wall-clock deadline per request
+
+
+def _drip_body(req):
+    body = json.dumps(completion(STRATEGY)).encode()
+    req.write(req.head(200, {"Content-Type": "application/json", "Content-Length": str(len(body))}))
+    req.drip(body, 0.25)
+
+
+def _drip_head(req):
+    body = json.dumps(completion(STRATEGY)).encode()
+    req.drip(req.head(200, {"Content-Type": "application/json", "Content-Length": str(len(body)),
+                            "X-Padding": "p" * 200}) + body, 0.25)
+
+
+@pytest.mark.parametrize("route", [_drip_body, _drip_head], ids=["body", "headers"])
+def test_request_timeout_bounds_a_request_whose_answer_drips(route):
+    with HostileServer({"POST /v1/chat/completions": route}) as srv:
+        b = _backend(srv.url, request_timeout=1.0, max_retries=1)
+        out = _ask(b)
+        b.close()
+        assert srv.received["POST /v1/chat/completions"] == 2  # a timeout is retried
+    assert isinstance(out, RequestFailed) and "--request-timeout" in str(out), out
+
+
+def test_request_timeout_bounds_the_start_against_a_model_list_that_drips():
+    def drip(req):
+        body = json.dumps(models(MODEL)).encode()
+        req.write(req.head(200, {"Content-Type": "application/json", "Content-Length": str(len(body))}))
+        req.drip(body, 0.25)
+
+    with HostileServer({"GET /v1/models": drip}) as srv:
+        with pytest.raises(BackendError, match=f"server {srv.url} did not answer GET /models within 1 s"):
+            _start_within_guard(srv.url, request_timeout=1.0)
+
+
+# ------------------------------------------------------------------ 10. answers of bounded size
+
+
+def _endless(req):
+    """A chunked answer that never ends (a string that never closes), 64 KiB every 10 ms."""
+    req.write(req.head(200, {"Content-Type": "application/json", "Transfer-Encoding": "chunked"}))
+    req.write(b'1a\r\n{"choices": [{"message": "\r\n')
+    chunk = b"a" * 65536
+    while not req.server.stopping.wait(0.01):
+        req.write(b"%x\r\n%s\r\n" % (len(chunk), chunk))
+
+
+def test_an_endless_answer_is_cut_at_max_answer_bytes_and_is_a_malformed_answer():
+    with HostileServer({"POST /v1/chat/completions": _endless}) as srv:
+        b = _backend(srv.url, max_retries=1)
+        out = _ask(b)
+        b.close()
+        assert srv.received["POST /v1/chat/completions"] == 2  # retried, then the frame's error
+    assert isinstance(out, RequestFailed) and "--max-answer-bytes" in str(out), out
+    assert f"{1 << 20} bytes" in str(out)  # the documented default: 1 MiB
+
+
+def test_an_answer_announcing_or_sending_more_than_max_answer_bytes_is_malformed():
+    def announced(req):
+        req.write(req.head(200, {"Content-Type": "application/json", "Content-Length": str(10 ** 10)}))
+        req.write(b"{")
+
+    big = json.dumps(completion(STRATEGY + " and" * 5000)).encode()  # 20 KB, a complete valid answer
+    for route in (announced, lambda req: req.send(200, big)):
+        with HostileServer({"POST /v1/chat/completions": route}) as srv:
+            b = _backend(srv.url, max_retries=0, max_answer_bytes=16384)
+            out = _ask(b)
+            b.close()
+        assert isinstance(out, RequestFailed) and "more than 16384 bytes" in str(out), out
+    with HostileServer({"POST /v1/chat/completions": lambda req: req.send(200, big)}) as srv:
+        b = _backend(srv.url, max_retries=0, max_answer_bytes=len(big))  # at the cap: taken
+        assert _ask(b).startswith("When driving")
+        b.close()
+    with pytest.raises(BackendError, match="--max-answer-bytes must be >= 1024"):
+        _backend("http://127.0.0.1:1/v1", max_answer_bytes=10)
+
+
+def test_the_server_receives_the_key_and_asks_for_no_compression(monkeypatch):
+    monkeypatch.setenv(KEY_ENV, KEY)
+    with HostileServer() as srv:
+        b = _backend(srv.url, api_key_env=KEY_ENV)
+        assert _ask(b).startswith("When driving")
+        b.close()
+    assert all(h.get("authorization") == f"Bearer {KEY}" for h in srv.seen)
+    assert all(h.get("accept-encoding") == "identity" for h in srv.seen)
+
+
+def test_a_compressed_answer_is_malformed():
+    import gzip
+
+    packed = gzip.compress(json.dumps(completion(STRATEGY)).encode())
+    route = lambda req: req.send(200, packed, extra={"Content-Encoding": "gzip"})  # noqa: E731
+    with HostileServer({"POST /v1/chat/completions": route}) as srv:
+        b = _backend(srv.url, max_retries=0)
+        out = _ask(b)
+        b.close()
+    assert isinstance(out, RequestFailed) and "compressed (gzip)" in str(out), out
+
+
 # ------------------------------------------------------------------ 12, 13. answers that are not text
 
 
@@ -201,6 +301,57 @@ def test_a_manifest_key_with_a_lone_surrogate_is_refused_naming_its_line(tmp_pat
     manifest.write_text('{"key": "k", "image_path": "a\\udfff.jpg"}\n')
     with pytest.raises(SourceError, match=r"line 1: image_path is not valid Unicode"):
         open_source("manifest", str(manifest))
+
+
+# ------------------------------------------------------------------ 14. malformed GET /v1/models
+
+
+@pytest.mark.parametrize("body,why", [
+    (b"<html>not json</html>", "not JSON"),
+    (b'{"data": "nope"}', '"data" is a str, not a list'),
+    (b"[]", "a list, not an object"),
+    (b'{"data": [1, 2]}', 'entry 0 of "data" is an int, not an object with an "id"'),
+    (b'{"data": [{"id": 7}]}', 'entry 0 of "data" has an "id" that is not a non-empty string'),
+    (b'{"data": [{"id": "m\\ud800"}]}', "not valid Unicode"),
+    (b'{"object": "list"}', 'no "data"'),
+], ids=["html", "data-str", "list", "data-ints", "id-int", "id-surrogate", "no-data"])
+def test_a_malformed_model_list_is_one_line(body, why):
+    with HostileServer({"GET /v1/models": lambda req: req.send(200, body)}) as srv:
+        with pytest.raises(BackendError) as e:
+            _start_within_guard(srv.url)
+    msg = str(e.value)
+    assert f"server {srv.url}" in msg and why in msg and "\n" not in msg, msg
+
+
+def test_a_malformed_model_list_exits_2_in_one_line(tmp_path, tiny_encoder_dir):
+    from typer.testing import CliRunner
+
+    from annotate.cli import app
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    _image().save(root / "f0.jpg")
+    with HostileServer({"GET /v1/models": lambda req: req.send(200, b'{"data": "nope"}')}) as srv:
+        got = CliRunner().invoke(app, ["annotate", str(root), "--source", "folder", "--backend", "openai",
+                                       "--server", srv.url, "--encoder", str(tiny_encoder_dir),
+                                       "--store", str(tmp_path / "store"), "--quiet"])
+    assert got.exit_code == 2 and got.output.count("\n") == 1 and got.output.startswith("error: "), got.output
+
+
+def test_a_huge_model_list_is_cut_in_the_error_line_and_a_repeated_id_is_one_model():
+    many = json.dumps(models(*(f"model-{i}" for i in range(300_000)))).encode()
+    with HostileServer({"GET /v1/models": lambda req: req.send(200, many)}) as srv:
+        with pytest.raises(BackendError, match="several models") as e:
+            _start_within_guard(srv.url)
+        assert len(str(e.value)) < 1000 and "299990 more" in str(e.value)
+        with pytest.raises(BackendError, match="is not served") as e:
+            _start_within_guard(srv.url, model="other")
+        assert len(str(e.value)) < 1000
+    twice = json.dumps(models(MODEL, MODEL)).encode()
+    with HostileServer({"GET /v1/models": lambda req: req.send(200, twice)}) as srv:
+        b = _start_within_guard(srv.url)
+        assert b.model_id == MODEL
+        b.close()
 
 
 # ------------------------------------------------------------------ 17. a key that cannot be a header
