@@ -45,6 +45,7 @@ from schemas.commands import (
 
 __all__ = [
     "STRATEGY_OPENING",
+    "MAX_STRATEGY_CHARS",
     "PROB_SUM_TOLERANCE",
     "StrategyResult",
     "CommandResult",
@@ -58,6 +59,8 @@ __all__ = [
 STRATEGY_OPENING = "When driving in the current scenario"
 #: Words an answer must carry after the template's colon to count as a decision.
 MIN_STRATEGY_WORDS = 3
+#: Characters a valid strategy may have at most (the answer of a runaway model is no strategy).
+MAX_STRATEGY_CHARS = 10_000
 #: How far each category's probabilities may sum away from 1.
 PROB_SUM_TOLERANCE = 0.01
 
@@ -192,12 +195,16 @@ def parse_strategy(text: Any) -> StrategyResult:
     the answer begins (case-insensitively) with "When driving in the current scenario" and has
     at least three words after the template's colon (the first ``:`` after that opening; a
     full-width colon counts too). The cleaned text is returned in ``text``; the answer may span
-    several paragraphs.
+    several paragraphs, up to :data:`MAX_STRATEGY_CHARS` characters (a longer one is invalid: it is
+    stored raw, embedded and shown by the report in every row, and no planner uses an essay).
     """
     bad = _not_text(text)
     if bad:
         return StrategyResult(ok=False, error=bad)
     cleaned = _clean_strategy(text)
+    if len(cleaned) > MAX_STRATEGY_CHARS:
+        return StrategyResult(ok=False, error=f"the strategy is {len(cleaned)} characters long, longer than "
+                                              f"{MAX_STRATEGY_CHARS} characters: it begins {_quote_start(cleaned)}")
     m = _OPENING_RE.match(cleaned)
     if not m:
         return StrategyResult(

@@ -235,6 +235,15 @@ def test_a_compressed_answer_is_malformed():
     assert isinstance(out, RequestFailed) and "compressed (gzip)" in str(out), out
 
 
+def test_a_valid_strategy_has_a_bounded_length():
+    from annotate.parse import MAX_STRATEGY_CHARS, parse_strategy
+
+    head = "When driving in the current scenario, the driving decision-making thinking process is: keep the lane"
+    assert parse_strategy(head + " and" * 1000).ok
+    long = parse_strategy(head + " and" * (MAX_STRATEGY_CHARS // 4))
+    assert not long.ok and f"longer than {MAX_STRATEGY_CHARS} characters" in long.error
+
+
 # ------------------------------------------------------------------ 12, 13. answers that are not text
 
 
