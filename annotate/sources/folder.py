@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator
 
+import schemas
 from annotate.sources.base import Frame, Source
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
@@ -16,7 +17,8 @@ class FolderSource(Source):
     Key: the path relative to ``root`` without its extension, ``/``-separated (``"town1/000017"``).
     Names starting with ``.`` (hidden files, macOS ``._*`` resource forks) are skipped. Two images that
     differ only by extension would share a key: the first in sorted order is kept, the other is noted
-    in ``problems``. Symlink loops and unreadable folders are noted in ``problems`` and skipped; an
+    in ``problems``, and so is an image whose path is not UTF-8 (a store keys frames by valid Unicode).
+    Symlink loops and unreadable folders are noted in ``problems`` and skipped; an
     image-named entry that is no regular file (a FIFO, a dangling link) is yielded and noted, so the
     run stores it with its error.
     """
@@ -31,6 +33,10 @@ class FolderSource(Source):
         seen: dict[str, str] = {}
         for path, regular in _walk_sorted(self.root, self._problem):
             rel = os.path.relpath(path, self.root).replace(os.sep, "/")
+            if schemas.unicode_problem(path):  # a name that is not UTF-8: no store column can hold its key
+                self._problem(os.fsencode(path).decode("utf-8", "backslashreplace"),
+                              "file or folder name is not UTF-8 (no store can hold it as a key); skipped")
+                continue
             key = os.path.splitext(rel)[0]
             if key in seen:
                 self._problem(path, f"key {key!r} already used by {seen[key]}; skipped")

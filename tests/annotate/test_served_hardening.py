@@ -10,7 +10,9 @@ not a measurement.
 from __future__ import annotations
 
 import json
+import os
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 from hostile_server import MODEL, STRATEGY, HostileServer, completion, models
@@ -310,6 +312,19 @@ def test_a_manifest_key_with_a_lone_surrogate_is_refused_naming_its_line(tmp_pat
     manifest.write_text('{"key": "k", "image_path": "a\\udfff.jpg"}\n')
     with pytest.raises(SourceError, match=r"line 1: image_path is not valid Unicode"):
         open_source("manifest", str(manifest))
+
+
+def test_an_image_whose_name_is_not_utf8_is_a_source_problem_not_a_lost_shard(tmp_path):
+    from annotate.sources import open_source
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    _image().save(root / "good.jpg")
+    _image().save(Path(os.fsdecode(bytes(root) + b"/bad\xff.jpg")))
+    src = open_source("folder", str(root))
+    assert [f.key for f in src.frames()] == ["good"]
+    assert len(src.problems) == 1 and "bad\\xff.jpg: file or folder name is not UTF-8" in src.problems[0]
+    str(src.problems[0]).encode("utf-8")
 
 
 # ------------------------------------------------------------------ 14. malformed GET /v1/models
