@@ -32,7 +32,8 @@ ANNOTATE_FIELDS = {
        ("device", "dtype", "attn_implementation", "max_pixels", "max_new_tokens", "temperature", "top_p")},
     "server": "backend_options.servers",
     **{name: f"backend_options.{name}" for name in
-       ("api_key_env", "concurrency", "request_timeout", "max_retries", "server_kind", "server_down_after")},
+       ("api_key_env", "concurrency", "request_timeout", "max_retries", "server_kind", "server_down_after",
+        "max_answer_bytes")},
     "ray_address": "executor_options.address",
     **{name: f"executor_options.{name}" for name in
        ("workers", "gpus_per_worker", "cpus_per_worker", "frames_per_task")},
@@ -119,6 +120,7 @@ def annotate_cmd(
     max_retries: int = option(_S, "max_retries", "--max-retries"),
     server_kind: str | None = option(_S, "server_kind", "--server-kind"),
     server_down_after: float = option(_S, "server_down_after", "--server-down-after"),
+    max_answer_bytes: int = option(_S, "max_answer_bytes", "--max-answer-bytes"),
     command_mode: str = option(_C, "command_mode", "--command-mode"),
     strategy_prompt: str = option(_C, "strategy_prompt", "--strategy-prompt"),
     command_prompt: str | None = option(_C, "command_prompt", "--command-prompt"),
