@@ -32,7 +32,6 @@ import ctypes
 import functools
 import math
 import os
-import stat
 import struct
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -43,6 +42,8 @@ from typing import IO
 
 import numpy as np
 from PIL import ExifTags, Image, ImageFile, ImageOps, UnidentifiedImageError
+
+from store.files import file_kind
 
 #: Default cap on the pixels an image may declare (``--max-image-pixels``): 200 megapixels holds any
 #: camera frame (a 200 MP phone sensor is 16320x12240; driving datasets are 1-8 MP) while refusing
@@ -56,8 +57,6 @@ FALLBACK_PIXEL_BUDGET = 4096 * 4096
 #: system (see :func:`_release_freed_memory`); camera frames (1-12 MP) never pay for it.
 RELEASE_ABOVE_PIXELS = 16_000_000
 
-_FILE_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"),
-               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
 _ORIENTATION = ExifTags.Base.Orientation
 
 
@@ -130,13 +129,6 @@ def load_image(path: str, max_pixels: int | None = None, max_image_pixels: int =
     if decoded > RELEASE_ABOVE_PIXELS:  # the full-size pixels are freed by now: give them back to the system
         _release_freed_memory()
     return LoadedImage(img, None)
-
-
-def file_kind(mode: int) -> str | None:
-    """What a non-regular file is (``"a FIFO"``, ``"a folder"``, ...) from its ``st_mode``; None for a regular file."""
-    if stat.S_ISREG(mode):
-        return None
-    return next((name for test, name in _FILE_KINDS if test(mode)), "not a regular file")
 
 
 def _decode(f: IO[bytes], path: str, budget: int, max_image_pixels: int,

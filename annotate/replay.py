@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from annotate.config import AnnotateConfig, AnnotateError
-from store.runs import EMBED_KIND, read_run_record
+from store.runs import EMBED_KIND, RunRecordError, read_run_record
 
 #: Option dicts of AnnotateConfig whose keys an override may name as ``"<dict>.<key>"``.
 OPTION_DICTS = ("source_options", "backend_options", "executor_options")
@@ -40,8 +40,10 @@ def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
         record = read_run_record(p)
     except FileNotFoundError:
         raise AnnotateError(f"--from-run {p}: no such run record (they are STORE/runs/<run_id>.json)") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise AnnotateError(f"--from-run {p}: not a readable run record ({type(exc).__name__}: {exc})") from None
+    except RunRecordError as exc:
+        raise AnnotateError(f"--from-run {p}: {exc}") from None
+    except OSError as exc:
+        raise AnnotateError(f"--from-run {p}: not a readable run record ({exc.strerror or exc})") from None
     if record.kind == EMBED_KIND:
         raise AnnotateError(f"--from-run {p}: a `realad embed` run, not an annotate run")
     if not record.config:

@@ -23,17 +23,25 @@ from pathlib import Path
 from typing import Any
 
 from store.atomic import atomic_write_bytes
+from store.errors import StoreError
+from store.files import read_small_file
 from store.manifest import RUNS_DIR
 
 #: ``kind`` of a record written by ``realad embed`` (annotate's records carry no kind).
 EMBED_KIND = "embed"
 #: Config field names of realad-annotate 0.1 -> today's (:meth:`RunRecord.from_json` renames them).
 LEGACY_CONFIG_NAMES = {"shard": "part"}
+#: Bytes a run record may have to be read (a long run's list of source problems fits).
+MAX_RECORD_BYTES = 64 << 20
 
 
 def new_run_id() -> str:
     """A fresh run id: the UTC time to the second and 6 random hex digits (``20261218T101500-3fa2c1``)."""
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
+
+
+class RunRecordError(StoreError, ValueError):
+    """A file that is no run record: not a regular file, too large, not JSON, not an object."""
 
 
 @dataclass
@@ -107,25 +115,36 @@ class RunRecord:
 
 
 def read_run_record(path: str | os.PathLike) -> RunRecord:
-    """The record at ``path`` (OSError, ValueError on an unreadable or non-object file)."""
-    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    """The record at ``path``: FileNotFoundError (and OSErrors of opening it) or :class:`RunRecordError`,
+    whose message says why, for anything that is not a run record. A record may come from anyone (it
+    travels with its store; ``--from-run`` reads it), so it is read as a regular file of at most
+    :data:`MAX_RECORD_BYTES`: a FIFO, a link to ``/dev/zero``, a folder are refused before a byte is
+    read, and JSON nested too deeply for the parser is refused too."""
+    raw = read_small_file(path, MAX_RECORD_BYTES, RunRecordError)
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise RunRecordError(f"not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    except RecursionError:
+        raise RunRecordError("its JSON is nested too deeply to be a run record") from None
+    except ValueError as exc:
+        raise RunRecordError(f"not JSON ({exc})") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: a run record is a JSON object")
+        raise RunRecordError("a run record is a JSON object")
     return RunRecord.from_json(Path(path).stem, data)
 
 
 def run_records(root: str | os.PathLike) -> Iterator[tuple[str, RunRecord]]:
-    """(run id, record) of every readable run record, oldest file name first."""
+    """(run id, record) of every readable run record, oldest file name first (read as
+    :func:`read_run_record` reads one; what it refuses is skipped)."""
     folder = Path(root) / RUNS_DIR
     if not folder.is_dir():
         return
     for path in sorted(folder.glob("*.json")):
         try:
-            data = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            yield path.stem, read_run_record(path)
+        except (OSError, RunRecordError):
             continue
-        if isinstance(data, dict):
-            yield path.stem, RunRecord.from_json(path.stem, data)
 
 
 def encoder_folders(root: str | os.PathLike, encoder_id: str) -> list[str]:

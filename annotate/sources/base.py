@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from annotate.images import file_kind
 from schemas.errors import RealadError
+from store.files import file_kind
 
 
 class SourceError(RealadError):

@@ -1,0 +1,92 @@
+"""``realad annotate --from-run`` on records someone else wrote (issue 18, round 2).
+
+A run record travels with its store, so a replay reads a file it did not write: its prompt paths
+must not pick files of this machine to send to the server the record names (item 8), the record
+itself must be a regular file of bounded size (item 11), and every field must have its type before
+anything loads (item 15). Servers are the tests' own (tests/annotate/hostile_server.py); nothing
+here needs a model.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from annotate.cli import app
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture()
+def frames(tmp_path):
+    root = tmp_path / "imgs"
+    root.mkdir()
+    Image.new("RGB", (32, 24), (10, 80, 200)).save(root / "f0.png")
+    return root
+
+
+def _record(tmp_path, config: dict, name: str = "r1") -> Path:
+    """A run record as realad annotate writes it (``STORE/runs/<id>.json``), with ``config`` as given."""
+    path = tmp_path / "records" / f"{name}.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps({"status": "finished", "config": config, "summary": {"run_id": name}}))
+    return path
+
+
+def _served(frames, tmp_path, url: str, tiny_encoder_dir, **fields) -> dict:
+    return {"root": str(frames), "store": str(tmp_path / "store"), "model": None, "source": "folder",
+            "backend": "openai", "backend_options": {"servers": [url], "max_retries": 0},
+            "encoder": str(tiny_encoder_dir), **fields}
+
+
+def _replay(path: Path, *flags: str):
+    return CliRunner().invoke(app, ["annotate", "--from-run", str(path), "--quiet", *flags])
+
+
+# ------------------------------------------------------------------ 11. the record is a bounded regular file
+
+
+def _limit_memory() -> None:  # what a run that reads /dev/zero to the end meets instead of the machine's memory
+    resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", PYTHONPATH=str(REPO))
+    return subprocess.run([sys.executable, "-m", "annotate.cli", *args], capture_output=True, text=True, env=env,
+                          cwd=REPO, timeout=timeout, preexec_fn=_limit_memory)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero", "folder", "too-big"])
+def test_from_run_reads_only_a_regular_file_of_bounded_size(tmp_path, kind):
+    path = tmp_path / "runs" / "r1.json"
+    path.parent.mkdir()
+    if kind == "fifo":
+        os.mkfifo(path)  # nothing ever writes it: reading it would wait forever
+    elif kind == "dev-zero":
+        path.symlink_to("/dev/zero")
+    elif kind == "folder":
+        path.mkdir()
+    else:
+        with open(path, "wb") as f:
+            f.write(b'{"status": "finished", "config": {"root": "')
+            f.truncate(100 << 20)  # 100 MB, sparse
+    got = _cli("annotate", "--from-run", str(path))
+    assert got.returncode == 2, got.stderr[-2000:]
+    assert got.stderr.count("\n") == 1 and got.stderr.startswith(f"error: --from-run {path}: "), got.stderr[-2000:]
+    what = {"fifo": "a FIFO", "dev-zero": "a character device", "folder": "a folder", "too-big": "bytes, more than"}
+    assert what[kind] in got.stderr
+
+
+
+def test_a_record_nested_100k_deep_is_one_line(tmp_path):
+    path = tmp_path / "r1.json"
+    path.write_text('{"status": "finished", "config": {"root": "x"}, "summary": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    got = _replay(path)
+    assert got.exit_code == 2 and got.output.count("\n") == 1 and "nested" in got.output, got.output
