@@ -10,14 +10,17 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import prompts as prompt_registry
 from annotate.backends import BackendError, options_class
 from annotate.images import DEFAULT_MAX_IMAGE_PIXELS
 from schemas.errors import RealadError
+from schemas.fields import check_types
 
 COMMAND_MODES = ("free", "constrained", "probs")
 #: Where a run's per-frame work can run (``--executor``; :mod:`annotate.executors`).
@@ -56,7 +59,11 @@ class RayOptions:
     cpus_per_worker: float = 1.0
     frames_per_task: int | None = None
 
+    #: Field -> the name a refusal gives it, where that is not ``--field-name``.
+    FLAGS: ClassVar[dict[str, str]] = {"address": "--ray-address"}
+
     def __post_init__(self) -> None:
+        check_types(self, AnnotateError, self.FLAGS)  # a run record's "x" for --workers is refused here
         if self.workers is not None and self.workers < 1:
             raise AnnotateError(f"--workers must be >= 1, got {self.workers}")
         if self.gpus_per_worker is not None and not self.gpus_per_worker >= 0:
@@ -143,9 +150,24 @@ class AnnotateConfig:
     executor: str = "local"
     executor_options: dict = field(default_factory=dict)
 
+    #: Field -> the name a refusal gives it, where that is not ``--field-name``.
+    FLAGS: ClassVar[dict[str, str]] = {"root": "ROOT", "store": "--store", "prompt_dirs": "--prompt-dir",
+                                       "progress": "progress (--quiet)", "source_options": "source_options",
+                                       "backend_options": "backend_options", "executor_options": "executor_options"}
+    #: Fields that name files or folders: an ``os.PathLike`` is taken as its path string.
+    PATH_FIELDS: ClassVar[tuple[str, ...]] = ("root", "store", "model", "strategy_prompt", "command_prompt", "encoder")
+
     def __post_init__(self) -> None:
         """Options are checked when the config is built, before anything loads: AnnotateError (or the
-        backend options' BackendError) with one line naming the flag."""
+        backend options' BackendError) with one line naming the flag. First each field's type (a run
+        record is JSON anyone may have edited: ``"5"``, ``2.5``, ``"no"``, ``null`` are refused there,
+        not after the model has loaded), then the values."""
+        for name in self.PATH_FIELDS:
+            if isinstance(getattr(self, name), os.PathLike):
+                setattr(self, name, os.fspath(getattr(self, name)))
+        if isinstance(self.prompt_dirs, (list, tuple)):
+            self.prompt_dirs = tuple(os.fspath(d) if isinstance(d, os.PathLike) else d for d in self.prompt_dirs)
+        check_types(self, AnnotateError, self.FLAGS)
         if self.command_mode not in COMMAND_MODES:
             raise AnnotateError(f"--command-mode must be one of {', '.join(COMMAND_MODES)}, got {self.command_mode!r}")
         if self.max_attempts < 1:

@@ -60,8 +60,9 @@ def read_run_config(path: str | os.PathLike) -> tuple[str, dict[str, Any]]:
         config["part"] = tuple(config["part"])
     if isinstance(config.get("prompt_dirs"), list):
         config["prompt_dirs"] = tuple(config["prompt_dirs"])
-    for name in OPTION_DICTS:
-        config[name] = dict(config.get(name) or {})
+    for name in OPTION_DICTS:  # absent or null: empty; anything but an object is refused by AnnotateConfig
+        if config.get(name) is None:
+            config[name] = {}
     return str(record.summary.get("run_id") or record.run_id), config
 
 
@@ -73,6 +74,8 @@ def apply_overrides(config: dict[str, Any], overrides: dict[str, Any]) -> list[s
         head, _, key = name.partition(".")
         if key and head in OPTION_DICTS:
             opts = config.setdefault(head, {})
+            if not isinstance(opts, dict):
+                raise AnnotateError(f"cannot override {name!r}: the record's {head} is not an object ({{...}})")
             if value is None:
                 opts.pop(key, None)
             else:

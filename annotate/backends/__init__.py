@@ -40,6 +40,7 @@ from typing import Any, ClassVar, NamedTuple
 from PIL import Image
 
 from schemas.errors import RealadError
+from schemas.fields import check_types
 
 #: The folder of the bundled demo model (package data, built by ``annotate.demo.train``).
 DEMO_MODEL_DIR = Path(__file__).resolve().parent.parent / "demo" / "model"
@@ -109,9 +110,14 @@ class BackendOptions:
     temperature: float = 0.7
     top_p: float = 0.9
 
+    #: Field -> the name a refusal gives it, where that is not ``--field-name``.
+    FLAGS: ClassVar[dict[str, str]] = {}
+
     def __post_init__(self) -> None:
         """Values no backend can use are refused here, when the options are built (before any model
-        loads), with one line naming the CLI flag."""
+        loads), with one line naming the CLI flag: first a value of the wrong type (a run record's
+        ``"5"``), then one out of range."""
+        check_types(self, BackendError, self.FLAGS)
         if self.batch_size < 1:
             raise BackendError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.max_new_tokens < 1:

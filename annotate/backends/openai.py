@@ -65,7 +65,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from PIL import Image
 
@@ -117,6 +117,8 @@ class ServedOptions(BackendOptions):
     server_down_after: float = 20.0
     max_answer_bytes: int = 1 << 20
 
+    FLAGS: ClassVar[dict[str, str]] = {"servers": "--server"}
+
     def __post_init__(self) -> None:
         """The common checks, then the served ones (one line naming the flag)."""
         super().__post_init__()
@@ -124,8 +126,6 @@ class ServedOptions(BackendOptions):
             raise BackendError("backend 'openai' needs at least one --server URL (the /v1 base, "
                                "e.g. http://127.0.0.1:8000/v1)")
         for u in self.servers:
-            if not isinstance(u, str):
-                raise BackendError(f"--server must be a URL, got {type(u).__name__}")
             if not re.match(r"^https?://[^/\s]+", u):
                 raise BackendError(f"--server {redact_url(u)!r} is not an http(s) URL "
                                    "(give the /v1 base, e.g. http://127.0.0.1:8000/v1)")

@@ -16,10 +16,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from hostile_server import HostileServer
 from PIL import Image
 from typer.testing import CliRunner
 
 from annotate.cli import app
+from schemas.errors import RealadError
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -83,6 +85,57 @@ def test_from_run_reads_only_a_regular_file_of_bounded_size(tmp_path, kind):
     what = {"fifo": "a FIFO", "dev-zero": "a character device", "folder": "a folder", "too-big": "bytes, more than"}
     assert what[kind] in got.stderr
 
+
+# ------------------------------------------------------------------ 15. typed fields, before anything loads
+
+
+NAN = float("nan")
+
+
+@pytest.mark.parametrize("field,value,named", [
+    ("max_attempts", "5", "--max-attempts"),
+    ("max_attempts", True, "--max-attempts"),
+    ("batch_size", 2.5, "--batch-size"),
+    ("batch_size", NAN, "--batch-size"),
+    ("seed", "abc", "--seed"),
+    ("limit", "3", "--limit"),
+    ("resume", "no", "--resume"),
+    ("skip_bad", 1, "--skip-bad"),
+    ("root", 123, "ROOT"),
+    ("store", None, "--store"),
+    ("model", 7, "--model"),
+    ("strategy_prompt", ["paper_strategy"], "--strategy-prompt"),
+    ("prompt_dirs", "prompts", "--prompt-dir"),
+    ("part", [0], "--part"),
+    ("backend_options", "str", "backend_options"),
+    ("source_options", [], "source_options"),
+    ("backend_options.concurrency", "64", "--concurrency"),
+    ("backend_options.request_timeout", "x", "--request-timeout"),
+    ("backend_options.servers", "http://127.0.0.1:1/v1", "--server"),
+    ("backend_options.temperature", NAN, "--temperature"),
+    ("executor_options.workers", "x", "--workers"),
+], ids=lambda v: repr(v)[:24])
+def test_an_ill_typed_record_field_is_one_line_naming_it_before_anything_loads(tmp_path, frames, tiny_encoder_dir,
+                                                                               field, value, named):
+    from annotate.replay import replay_config
+
+    with HostileServer() as srv:
+        config = _served(frames, tmp_path, srv.url, tiny_encoder_dir)
+        if field.startswith("executor_options."):
+            config.update(executor="ray", executor_options={})
+        head, _, key = field.partition(".")
+        if key:
+            config[head][key] = value
+        else:
+            config[field] = value
+        record = _record(tmp_path, config)
+        with pytest.raises(RealadError) as e:
+            replay_config(record)
+        got = _replay(record)
+        assert srv.received == {}  # refused before any server was asked
+    assert named in str(e.value) and "\n" not in str(e.value), str(e.value)
+    assert got.exit_code == 2 and got.output.count("\n") == 1 and named in got.output, got.output
+    assert not (tmp_path / "store").exists()  # no record left 'running': nothing was started
 
 
 def test_a_record_nested_100k_deep_is_one_line(tmp_path):
