@@ -14,6 +14,14 @@ which the caller passes). Secrets never are: a record holds the *name* of the AP
 Paths are replayed as recorded (as they were given); override ``root`` and ``store`` on a machine
 where the data live elsewhere.
 
+A record travels with its store, so a replay may run someone else's file. It is read as a regular
+file of bounded size (:func:`store.runs.read_run_record`), every field with its type checked by the
+config dataclasses before anything loads, and it may not choose which of this machine's files
+become prompts (and so go to the servers it names): a prompt path must lie in the package's
+``prompts/`` or in a ``--prompt-dir`` given with the replay (an override), and so must the record's
+``prompt_dirs`` (:func:`check_replayed_prompts`). :func:`contacts` names the servers the replay will
+send frames and prompts to, for the CLI to print before it starts.
+
 Older records are read too (:meth:`store.runs.RunRecord.from_json` reads 0.1's ``"shard": [i, n]`` as
 ``part``).
 """
@@ -94,4 +102,50 @@ def replay_config(path: str | os.PathLike, overrides: dict[str, Any] | None = No
     run_id, config = read_run_config(path)
     names = apply_overrides(config, dict(overrides or {}))
     cfg = AnnotateConfig(**config, progress=progress)
+    check_replayed_prompts(cfg, names, path)
     return cfg, {"replayed_from": run_id, "overrides": names}
+
+
+def check_replayed_prompts(cfg, overridden: list[str], path: str | os.PathLike) -> None:
+    """Refuse a replayed config whose prompts the record chose from outside the package's ``prompts/``
+    and the ``--prompt-dir`` folders given with the replay: a prompt file path (``strategy_prompt``,
+    ``command_prompt``) or a prompt folder (``prompt_dirs``) taken from the record, not from an
+    override. Otherwise ``"strategy_prompt": "../../etc/passwd"`` would send that file to the record's
+    server. Links are resolved before the check."""
+    import prompts as prompt_registry
+
+    given = [Path(d) for d in cfg.prompt_dirs] if "prompt_dirs" in overridden else []
+    allowed = [Path(os.path.realpath(d)) for d in (prompt_registry.PACKAGE_DIR, *given)]
+
+    def inside(p: str | os.PathLike) -> bool:
+        real = Path(os.path.realpath(p))
+        return any(real == a or a in real.parents for a in allowed)
+
+    rule = "a replay reads prompts only from the package's prompts/ and a --prompt-dir given on the command line"
+    if "prompt_dirs" not in overridden:
+        for folder in cfg.prompt_dirs:
+            if not inside(folder):
+                raise AnnotateError(f"--from-run {path}: the record's prompt_dirs holds {folder}; {rule} "
+                             f"(give --prompt-dir {folder} to allow it)")
+    for name in ("strategy_prompt", "command_prompt"):
+        value = getattr(cfg, name)
+        if name in overridden or value is None or not prompt_registry.names_a_file(value):
+            continue
+        if not inside(value):
+            raise AnnotateError(f"--from-run {path}: the record's {name} is the file {value}; {rule} "
+                         "(give --prompt-dir with the folder that holds it to allow it)")
+
+
+def contacts(cfg, overridden: list[str]) -> str | None:
+    """What a replay of ``cfg`` will connect to, for the CLI to say before it does (None: nothing):
+    the servers that get its frames and prompts, and a Ray cluster's address."""
+    parts = []
+    servers = cfg.backend_options.get("servers") if cfg.backend == "openai" else None
+    if servers:
+        whose = "--server" if "backend_options.servers" in overridden else "the record's --server"
+        parts.append(f"frames and prompts go to {', '.join(servers)} ({whose})")
+    address = cfg.executor_options.get("address") if cfg.executor == "ray" else None
+    if address:
+        whose = "--ray-address" if "executor_options.address" in overridden else "the record's --ray-address"
+        parts.append(f"the Ray cluster at {address} runs it ({whose})")
+    return "; ".join(parts) or None

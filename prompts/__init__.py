@@ -85,11 +85,18 @@ def list_prompts(extra_dirs: Iterable[str | os.PathLike] = ()) -> dict[str, Prom
     return found
 
 
+def names_a_file(id_or_path: str | os.PathLike) -> bool:
+    """Whether :func:`load_prompt` reads ``id_or_path`` as a file path (it ends in ``.txt`` or holds a
+    path separator) rather than looking it up as an id."""
+    s = str(id_or_path)
+    return Path(s).suffix == ".txt" or os.sep in s
+
+
 def load_prompt(id_or_path: str | os.PathLike, extra_dirs: Iterable[str | os.PathLike] = ()) -> Prompt:
     """A prompt by id (searched as :func:`search_dirs` says) or by the path of a ``.txt`` file."""
     s = str(id_or_path)
     path = Path(s)
-    if path.suffix == ".txt" or os.sep in s:
+    if names_a_file(s):
         if not path.is_file():
             raise PromptError(f"prompt file not found: {path}")
         return _read(path.resolve())

@@ -13,7 +13,7 @@ from annotate.backends.openai import ServedOptions
 from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION, cli_errors
 from annotate.cli.fields import field_help, option
 from annotate.config import AnnotateConfig, AnnotateError, BackendStopped, RayOptions, parse_part
-from annotate.replay import replay_config
+from annotate.replay import contacts, replay_config
 
 # `realad annotate`'s defaults and help texts come from the config dataclasses (annotate/cli/fields.py).
 _C, _B, _S, _R = AnnotateConfig, BackendOptions, ServedOptions, RayOptions
@@ -168,6 +168,9 @@ def annotate_cmd(
             values = _field_values(params)
             overrides = {field: values[field] for name, field in ANNOTATE_FIELDS.items() if _given(ctx, name)}
             cfg, provenance = replay_config(from_run, overrides, progress=not quiet)
+            reach = contacts(cfg, provenance["overrides"])
+            if reach:  # someone else's record may name any server: say where this machine's data go
+                typer.echo(f"replaying run {provenance['replayed_from']}: {reach}", err=True)
         else:
             cfg, provenance = AnnotateConfig(**_fresh_config(ctx, params), progress=not quiet), None
         try:

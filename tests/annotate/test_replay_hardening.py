@@ -52,6 +52,45 @@ def _replay(path: Path, *flags: str):
     return CliRunner().invoke(app, ["annotate", "--from-run", str(path), "--quiet", *flags])
 
 
+# ------------------------------------------------------------------ 8. prompt paths and servers of a replay
+
+
+def test_a_replayed_prompt_path_outside_prompts_and_the_command_lines_prompt_dirs_is_refused(
+        tmp_path, frames, tiny_encoder_dir):
+    secret = tmp_path / "home" / "notes.txt"
+    secret.parent.mkdir()
+    secret.write_text("my bank PIN is 1234\n")
+    with HostileServer() as srv:
+        for fields in ({"strategy_prompt": "../" * 12 + "etc/passwd"}, {"strategy_prompt": str(secret)},
+                       {"command_prompt": str(secret)}, {"prompt_dirs": [str(secret.parent)], "strategy_prompt": "notes"}):
+            got = _replay(_record(tmp_path, _served(frames, tmp_path, srv.url, tiny_encoder_dir, **fields)))
+            assert got.exit_code == 2 and got.output.count("\n") == 1, got.output
+            assert "a replay reads prompts only from the package's prompts/ and a --prompt-dir given on the command line" \
+                in got.output, got.output
+        assert srv.received == {}  # refused before the server is asked anything
+        # the same record replayed with the folder allowed on the command line runs
+        record = _record(tmp_path, _served(frames, tmp_path, srv.url, tiny_encoder_dir, strategy_prompt=str(secret)))
+        got = _replay(record, "--prompt-dir", str(secret.parent))
+        assert got.exit_code == 0, got.output
+        assert srv.received["POST /v1/chat/completions"] >= 2
+        # a bundled prompt given by its path is the package's own: replayed as is
+        bundled = REPO / "prompts" / "paper_strategy.txt"
+        got = _replay(_record(tmp_path, _served(frames, tmp_path, srv.url, tiny_encoder_dir, strategy_prompt=str(bundled),
+                                                resume=False)))
+        assert got.exit_code == 0, got.output
+
+
+def test_a_replay_names_the_servers_it_will_contact_before_it_contacts_them(tmp_path, frames, tiny_encoder_dir):
+    with HostileServer() as srv, HostileServer() as other:
+        record = _record(tmp_path, _served(frames, tmp_path, srv.url, tiny_encoder_dir))
+        got = _replay(record)
+        assert got.exit_code == 0, got.output
+        assert f"replaying run r1: frames and prompts go to {srv.url} (the record's --server)" in got.output
+        got = _replay(record, "--server", other.url, "--no-resume")
+        assert got.exit_code == 0, got.output
+        assert f"replaying run r1: frames and prompts go to {other.url} (--server)" in got.output
+
+
 # ------------------------------------------------------------------ 11. the record is a bounded regular file
 
 
