@@ -32,6 +32,7 @@ from typing import BinaryIO
 
 from store.atomic import atomic_write_with
 from store.errors import StoreError
+from store.files import file_kind
 from store.manifest import FEATURES_FORMAT, FORMAT, LOCK_NAME, MANIFEST_NAME, SHARD_DIR
 
 #: The name that means standard output.
@@ -66,15 +67,6 @@ def store_holding(path: str | os.PathLike) -> Path | None:
     return None
 
 
-def _kind(mode: int) -> str | None:
-    """What a non-regular file is, for messages (None: a regular file)."""
-    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISBLK, "a block device"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return name
-    return None
-
-
 def _names_a_descriptor(path: str | os.PathLike) -> bool:
     """Whether ``path`` reaches, link by link, a file descriptor of a process (``/proc/<pid>/fd/N``,
     ``/dev/fd/N``): ``/dev/stdout`` redirected to a file is then that open file, written through."""
@@ -99,7 +91,7 @@ def check_output(out: str | os.PathLike, what: str = "--out", stores: Sequence[s
         mode = None  # a new path (writing it says why, if its folder cannot be made)
     except OSError as exc:
         raise OutputPathError(f"{what} {out}: cannot be written ({exc.strerror or exc})") from None
-    kind = None if mode is None else _kind(mode)
+    kind = None if mode is None else file_kind(mode)
     if kind in ("a character device", "a FIFO", "a socket"):
         return  # written through, never replaced: not one of a store's files
     target = Path(os.path.realpath(out))
