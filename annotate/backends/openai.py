@@ -339,6 +339,9 @@ class OpenAIBackend(Backend):
         try:  # the start asks on the event loop too: under the same deadline and size bound as requests
             probed = [self._run(self._probe(u)) for u in urls]
             self.model_id = self._pick_model(model_id, probed)
+            if redact_key(self.model_id, self._key) != self.model_id:  # it goes into every row and the set id
+                raise BackendError(f"the served model's name holds (part of) the API key: "
+                                   f"{self._redact(self.model_id, 100)}; is the server echoing it?")
             kinds = {self._kind(u, entries, self.model_id, options.server_kind) for u, entries in zip(urls, probed)}
             if len(kinds) > 1:
                 raise BackendError(f"the servers are of different kinds ({', '.join(sorted(kinds))}); "
@@ -485,7 +488,7 @@ class OpenAIBackend(Backend):
         except Exception:  # noqa: BLE001 - the version is provenance, not a requirement
             return None
         version = got.get("version") if isinstance(got, dict) else None
-        return printable(str(version))[:100] if version else None
+        return self._redact(version, 100) if version else None
 
     def _dialect_name(self) -> str | None:
         fields = self.servers[0].constrain_fields

@@ -113,6 +113,23 @@ def test_the_key_reaches_no_stderr_run_record_error_column_or_report(tmp_path, m
     assert "yyyy" in report.read_text() and not _leaked(report.read_text())
 
 
+def test_a_model_name_or_version_echoing_the_key_does_not_carry_it_into_rows_or_records(monkeypatch):
+    def echo_in_id(req):
+        req.send_json(200, models("m-" + req.headers["Authorization"].removeprefix("Bearer ")))
+
+    monkeypatch.setenv(KEY_ENV, KEY)
+    with HostileServer({"GET /v1/models": echo_in_id}) as srv:
+        with pytest.raises(BackendError, match="holds \\(part of\\) the API key") as e:
+            _backend(srv.url, api_key_env=KEY_ENV)
+    assert not _leaked(str(e.value))
+    routes = {"GET /v1/models": lambda req: req.send_json(200, models(MODEL, owned_by="vllm")),
+              "GET /version": lambda req: req.send_json(200, {"version": "0.11.0+" + KEY})}
+    with HostileServer(routes) as srv:
+        b = _backend(srv.url, api_key_env=KEY_ENV)
+        assert b.settings["server_version"].startswith("0.11.0+") and not _leaked(repr(b.settings))
+        b.close()
+
+
 # ------------------------------------------------------------------ 5. user info in server URLs
 
 
