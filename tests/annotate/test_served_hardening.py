@@ -290,8 +290,8 @@ def test_an_answer_with_a_lone_surrogate_is_a_malformed_answer():
 
 @pytest.mark.parametrize("bad", ["int", "surrogate"])
 def test_an_answer_that_is_not_text_is_the_frames_error_and_the_run_finishes(tmp_path, tiny_encoder_dir, bad):
-    from annotate.encoder import load_encoder
     from annotate.engine import AnnotateConfig, run_annotate
+    from store.encoder import load_encoder
     from store.runs import run_records
 
     def route(req):  # the strategy is valid text; the command is an int, or the strategy holds a lone surrogate
