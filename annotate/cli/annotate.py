@@ -13,7 +13,7 @@ from annotate.backends.openai import ServedOptions
 from annotate.cli.common import READ_ANNO_OPTION, SOURCE_OPTION, SPLIT_OPTION, VERSION_OPTION, cli_errors
 from annotate.cli.fields import field_help, option
 from annotate.config import AnnotateConfig, AnnotateError, BackendStopped, RayOptions, parse_part
-from annotate.replay import replay_config
+from annotate.replay import contacts, replay_config
 
 # `realad annotate`'s defaults and help texts come from the config dataclasses (annotate/cli/fields.py).
 _C, _B, _S, _R = AnnotateConfig, BackendOptions, ServedOptions, RayOptions
@@ -32,7 +32,8 @@ ANNOTATE_FIELDS = {
        ("device", "dtype", "attn_implementation", "max_pixels", "max_new_tokens", "temperature", "top_p")},
     "server": "backend_options.servers",
     **{name: f"backend_options.{name}" for name in
-       ("api_key_env", "concurrency", "request_timeout", "max_retries", "server_kind", "server_down_after")},
+       ("api_key_env", "concurrency", "request_timeout", "max_retries", "server_kind", "server_down_after",
+        "max_answer_bytes")},
     "ray_address": "executor_options.address",
     **{name: f"executor_options.{name}" for name in
        ("workers", "gpus_per_worker", "cpus_per_worker", "frames_per_task")},
@@ -119,6 +120,7 @@ def annotate_cmd(
     max_retries: int = option(_S, "max_retries", "--max-retries"),
     server_kind: str | None = option(_S, "server_kind", "--server-kind"),
     server_down_after: float = option(_S, "server_down_after", "--server-down-after"),
+    max_answer_bytes: int = option(_S, "max_answer_bytes", "--max-answer-bytes"),
     command_mode: str = option(_C, "command_mode", "--command-mode"),
     strategy_prompt: str = option(_C, "strategy_prompt", "--strategy-prompt"),
     command_prompt: str | None = option(_C, "command_prompt", "--command-prompt"),
@@ -166,6 +168,9 @@ def annotate_cmd(
             values = _field_values(params)
             overrides = {field: values[field] for name, field in ANNOTATE_FIELDS.items() if _given(ctx, name)}
             cfg, provenance = replay_config(from_run, overrides, progress=not quiet)
+            reach = contacts(cfg, provenance["overrides"])
+            if reach:  # someone else's record may name any server: say where this machine's data go
+                typer.echo(f"replaying run {provenance['replayed_from']}: {reach}", err=True)
         else:
             cfg, provenance = AnnotateConfig(**_fresh_config(ctx, params), progress=not quiet), None
         try:
