@@ -1,6 +1,7 @@
 """Do ReAL-AD's SRI, TRI and HTD learn from the store? The paper's ablation (Table 3) on the demo world.
 
-    python -m bench.planner [--quick] [--scenes N] [--seeds 3] [--epochs E] [--json out.json] [--work DIR]
+    python -m bench.planner [--quick] [--scenes N] [--seeds 3] [--epochs E] [--settings 0,1,2,3,7]
+                            [--head NAME=VALUE ...] [--json out.json] [--work DIR]
 
 1. World: ``--scenes`` generated demo scenes (held-out seeds: the demo VLM never trained on them), written as
    a nuScenes ``v1.0-mini`` layout whose ego poses follow each scene's commands (``annotate.demo.motion``),
@@ -182,7 +183,7 @@ def load_inputs(root: Path, store: Path, tokens: list[str], made: list[scenes.Sc
 class SmallPlanner(nn.Module):
     """A small image encoder + ego-state MLP -> ego query; ``ReALADHead`` with one of the paper's settings."""
 
-    def __init__(self, setting: int, dim: int = 64, text_dim: int = 384) -> None:
+    def __init__(self, setting: int, dim: int = 64, text_dim: int = 384, head: dict | None = None) -> None:
         super().__init__()
         sri, tri, htd = SETTINGS[setting]
         self.encoder = nn.Sequential(
@@ -191,7 +192,7 @@ class SmallPlanner(nn.Module):
             nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ReLU(),
             nn.AdaptiveAvgPool2d((2, 4)), nn.Flatten(), nn.Linear(32 * 8, dim))
         self.ego = nn.Sequential(nn.Linear(1, dim), nn.ReLU(), nn.Linear(dim, dim))
-        self.head = ReALADHead(query_dim=dim, text_dim=text_dim, use_sri=sri, use_tri=tri, use_htd=htd)
+        self.head = ReALADHead(query_dim=dim, text_dim=text_dim, use_sri=sri, use_tri=tri, use_htd=htd, **(head or {}))
 
     def forward(self, batch: dict[str, torch.Tensor], gt: bool = True):
         ego = self.encoder(batch["img"] * 2 - 1) + self.ego(batch["ego_state"] / 10)
@@ -210,10 +211,10 @@ def l2_at(pred_offsets: torch.Tensor, gt_offsets: torch.Tensor) -> dict[str, flo
 
 
 def train_one(setting: int, seed: int, data: dict, train: torch.Tensor, test: torch.Tensor, epochs: int,
-              batch_size: int = 32, lr: float = 2e-3) -> dict[str, float]:
+              batch_size: int = 32, lr: float = 2e-3, head: dict | None = None) -> dict[str, float]:
     """Train one planner on ``train`` rows; its L2 on ``test`` rows and its last training loss."""
     torch.manual_seed(seed)
-    model = SmallPlanner(setting, text_dim=data["emb"].shape[1])
+    model = SmallPlanner(setting, text_dim=data["emb"].shape[1], head=head)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     order = torch.Generator().manual_seed(seed)
     steps = epochs * max(1, (len(train) + batch_size - 1) // batch_size)
@@ -242,13 +243,14 @@ def train_one(setting: int, seed: int, data: dict, train: torch.Tensor, test: to
     return out
 
 
-def costs(settings: list[int], data: dict, batch: int, repeats: int) -> dict[int, dict[str, float]]:
+def costs(settings: list[int], data: dict, batch: int, repeats: int,
+          head: dict | None = None) -> dict[int, dict[str, float]]:
     """Per setting, parameters and the median forward+backward milliseconds of one training call at ``batch``.
 
     The settings take turns, one call each per round, so that a change of load on a shared machine falls on
     all of them alike."""
     torch.manual_seed(0)
-    models = {s: SmallPlanner(s, text_dim=data["emb"].shape[1]).train() for s in settings}
+    models = {s: SmallPlanner(s, text_dim=data["emb"].shape[1], head=head).train() for s in settings}
     rows = torch.arange(batch) % len(data["gt"])
     b = {k: v[rows] for k, v in data.items()}
     times: dict[int, list[float]] = {s: [] for s in settings}
@@ -284,6 +286,16 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _value(text: str) -> int | float | bool | str:
+    """A ``--head`` value: an int, a float, true/false, or the string itself."""
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
 def _summary(values: list[float]) -> dict[str, float]:
     return {"mean": statistics.fmean(values), "sd": statistics.stdev(values) if len(values) > 1 else 0.0,
             "runs": values}
@@ -298,6 +310,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--epochs", type=int, default=None, help="training epochs (default 30; quick 10)")
     ap.add_argument("--settings", default=None, help="comma-separated setting ids of Table 3 (default 0,1,2,3,7; 0,1,2,3,4,5,6,7 for all)")
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per batch size (default 20; quick 5)")
+    ap.add_argument("--head", action="append", default=[], metavar="NAME=VALUE",
+                    help="a planner.ReALADConfig setting for every row, e.g. --head gru_init=linear --head lambda_kl=0")
     ap.add_argument("--work", default=None, help="folder for the layout and the store (default: a temporary one)")
     ap.add_argument("--json", default=None, help="write the figures here")
     args = ap.parse_args(argv)
@@ -305,6 +319,7 @@ def main(argv: list[str] | None = None) -> dict:
     epochs = args.epochs or (10 if args.quick else 30)
     repeats = args.repeats or (5 if args.quick else 20)
     settings = [int(s) for s in args.settings.split(",")] if args.settings else list(ROWS)
+    head = {name: _value(v) for name, v in (opt.split("=", 1) for opt in args.head)}
     if 0 not in settings:
         settings.insert(0, 0)  # the baseline every figure is compared with
     torch.set_num_threads(1)  # 2 shared cores: one thread gives steadier times, and leaves one to the rest
@@ -335,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict:
     train, test = torch.arange(n - n_test), torch.arange(n - n_test, n)
     results = {}
     for setting in settings:
-        runs = [train_one(setting, seed, data, train, test, epochs) for seed in range(args.seeds)]
+        runs = [train_one(setting, seed, data, train, test, epochs, head=head) for seed in range(args.seeds)]
         results[setting] = {k: _summary([r[k] for r in runs]) for k in runs[0]}
         line = f"setting {setting} {SETTINGS[setting]}: L2 avg {results[setting]['l2_avg']['mean']:.3f} ± " \
                f"{results[setting]['l2_avg']['sd']:.3f} m"
@@ -343,13 +358,13 @@ def main(argv: list[str] | None = None) -> dict:
             line += (f"; decoding the 'future' latent instead: {results[setting]['l2_avg_future_latent']['mean']:.3f} m, "
                      f"KL(current || future) {results[setting]['hier_kl']['mean']:.4f}")
         print(f"{line} ({time.perf_counter() - t0:.0f} s so far)", flush=True)
-    c1, c32 = costs(settings, data, 1, repeats), costs(settings, data, 32, repeats)
+    c1, c32 = costs(settings, data, 1, repeats, head), costs(settings, data, 32, repeats, head)
     rows = [{"setting": s, "params": c1[s]["params"], "ms_b1": c1[s]["ms"], "ms_b32": c32[s]["ms"], **results[s]}
             for s in settings]
     out = {
         "date": dt.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch "
         f"{torch.__version__}, 1 thread", "scenes": n, "train": len(train), "test": len(test), "seeds": args.seeds,
-        "epochs": epochs, "valid_commands": valid, "rows": rows, "seconds": time.perf_counter() - t0,
+        "epochs": epochs, "head": head, "valid_commands": valid, "rows": rows, "seconds": time.perf_counter() - t0,
     }
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
