@@ -51,6 +51,7 @@ from annotate.demo import motion, scenes
 from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.reference import quaternion_matrix
 from planner import ReALADHead
+from planner.losses import hier_kl
 from planner.transforms import LoadRealADAnnotations
 
 #: The paper's Table 3 settings: id -> (SRI, TRI, HTD).
@@ -239,7 +240,10 @@ def train_one(setting: int, seed: int, data: dict, train: torch.Tensor, test: to
             model.train()  # with the ground truth, the latent is drawn from the "future" distributions
             posterior = model(held)
             out["l2_avg_future_latent"] = l2_at(posterior.fine, data["gt"][test])["l2_avg"]
-            out["hier_kl"] = float(posterior.losses["loss_hier_kl"])
+            cur, fut, cfg = posterior.htd.current, posterior.htd.future, model.head.config
+            out["hier_kl"] = float(hier_kl((cur["coarse"][0], cur["fine"][0]), (cur["coarse"][1], cur["fine"][1]),
+                                           (fut["coarse"][0], fut["fine"][0]), (fut["coarse"][1], fut["fine"][1]),
+                                           beta_c=cfg.beta_c, beta_f=cfg.beta_f))  # unweighted by lambda_kl
     return out
 
 
