@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from planner.errors import PlannerError
 from schemas.errors import RealadError
 from store.dataloader import FIELDS, bench2drive_key
 from store.errors import MissingKeysError
@@ -106,10 +107,10 @@ class LoadRealADAnnotations:
                  annotation_set: str | None = None, where: str | None = None, missing: str = "error",
                  columns: Sequence[str] = DEFAULT_COLUMNS, prefix: str = "realad_", cache_size: int = 4096) -> None:
         if missing not in MISSING_POLICIES:
-            raise ValueError(f"LoadRealADAnnotations: missing must be one of {MISSING_POLICIES}, got {missing!r}")
+            raise PlannerError(f"LoadRealADAnnotations: missing must be one of {MISSING_POLICIES}, got {missing!r}")
         if isinstance(key, str):
             if key not in RESULTS_KEYS:
-                raise ValueError(f"LoadRealADAnnotations: key must be a callable or one of {sorted(RESULTS_KEYS)}, "
+                raise PlannerError(f"LoadRealADAnnotations: key must be a callable or one of {sorted(RESULTS_KEYS)}, "
                                  f"got {key!r}")
         elif not callable(key):
             raise TypeError(f"LoadRealADAnnotations: key must be a callable or one of {sorted(RESULTS_KEYS)}, "
@@ -117,9 +118,9 @@ class LoadRealADAnnotations:
         columns = tuple(columns)
         unknown = [c for c in columns if c not in FIELDS]
         if unknown:
-            raise ValueError(f"LoadRealADAnnotations: unknown annotation field(s) {unknown}; available: {list(FIELDS)}")
+            raise PlannerError(f"LoadRealADAnnotations: unknown annotation field(s) {unknown}; available: {list(FIELDS)}")
         if cache_size < 0:
-            raise ValueError(f"LoadRealADAnnotations: cache_size must be >= 0, got {cache_size}")
+            raise PlannerError(f"LoadRealADAnnotations: cache_size must be >= 0, got {cache_size}")
         self.store_path = os.fspath(store)
         self.key = key
         self.where = where

@@ -41,7 +41,7 @@ import pyarrow.compute as pc
 import torch
 from torch.utils.data import Dataset
 
-from store.errors import BadArgumentError, MissingKeysError
+from store.errors import BadArgumentError, FieldExistsError, MissingKeysError
 from store.reader import DEFAULT_LOOKUP_COLUMNS, MISSING_POLICIES, open_store
 
 DEFAULT_COLUMNS = DEFAULT_LOOKUP_COLUMNS  # what items carry unless asked otherwise: the store's default
@@ -243,7 +243,7 @@ class WithAnnotations(Dataset):
         for name, value in ann.items():
             field = self.prefix + name
             if field in item:
-                raise KeyError(f"{type(self.base).__name__}[{index}] already has a field {field!r}; choose another prefix")
+                raise FieldExistsError(f"{type(self.base).__name__}[{index}] already has a field {field!r}; choose another prefix")
             out[field] = value
         return out
 

@@ -48,6 +48,13 @@ class EncoderUnavailableError(StoreError):
     """``embed()`` / search needs the store's text encoder and it cannot be found or loaded here."""
 
 
+class FieldExistsError(StoreError, KeyError):
+    """A dataset item already has a field the annotations would be added under (choose another prefix)."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0])
+
+
 class MissingKeysError(StoreError, KeyError):
     """Some looked-up keys are not in the store; one error for the whole batch."""
 

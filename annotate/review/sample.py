@@ -25,12 +25,17 @@ import pyarrow as pa
 
 from annotate.evaluate import check_reference, stored_reference
 from schemas import CATEGORIES
+from schemas.errors import RealadError
 from store import Store
 from store.references import reference_path
 
 STRATA: tuple[str, ...] = ("disagrees", "agrees", "no_reference")
 _REF = "_realad_review_reference"
 _ROWS = "_realad_review_rows"
+
+
+class ReviewSampleError(RealadError, ValueError):
+    """A review sample that cannot be drawn as asked (a negative number of cards)."""
 
 
 @dataclass(frozen=True)
@@ -89,7 +94,7 @@ def draw_sample(st: Store, n: int, *, seed: int = 0, sets: Sequence[str] | None 
     store keeps, if any, else none (every frame is ``no_reference``).
     """
     if n < 0:
-        raise ValueError(f"--review must be >= 0 cards, got {n}")
+        raise ReviewSampleError(f"--review must be >= 0 cards, got {n}")
     chosen = list(dict.fromkeys(st.resolve_set(s) for s in sets)) if sets else [s["id"] for s in st.annotation_sets()]
     if reference is None and reference_path(st.root).is_file():
         reference = stored_reference(st)[0]
