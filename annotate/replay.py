@@ -32,6 +32,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import prompts as prompt_registry
 from annotate.config import AnnotateConfig, AnnotateError
 from store.runs import EMBED_KIND, RunRecordError, read_run_record
 
@@ -112,8 +113,6 @@ def check_replayed_prompts(cfg, overridden: list[str], path: str | os.PathLike) 
     ``command_prompt``) or a prompt folder (``prompt_dirs``) taken from the record, not from an
     override. Otherwise ``"strategy_prompt": "../../etc/passwd"`` would send that file to the record's
     server. Links are resolved before the check."""
-    import prompts as prompt_registry
-
     given = [Path(d) for d in cfg.prompt_dirs] if "prompt_dirs" in overridden else []
     allowed = [Path(os.path.realpath(d)) for d in (prompt_registry.PACKAGE_DIR, *given)]
 
