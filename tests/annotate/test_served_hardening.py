@@ -309,7 +309,7 @@ def test_an_answer_that_is_not_text_is_the_frames_error_and_the_run_finishes(tmp
                              progress=False, backend_options={"servers": (srv.url,), "max_retries": 0})
         s = run_annotate(cfg, encoder=load_encoder(str(tiny_encoder_dir)))
     assert s.processed == 2 and s.data_errors == 2
-    assert next(run_records(cfg.store))[1]["status"] == "finished"
+    assert next(run_records(cfg.store))[1].status == "finished"
     import store as store_api
 
     with store_api.open_store(cfg.store) as st:
