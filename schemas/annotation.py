@@ -2,7 +2,7 @@
 
 One row = one frame annotated by one *annotation set* (model, strategy prompt, command prompt,
 command mode, text encoder). :data:`COLUMNS` is the single definition of every column: its Arrow
-type, whether it may be null, and what it means. The README's column table is checked against it.
+type, whether it may be null, and what it means. The column table of docs/store.md is checked against it.
 
 Types are chosen for readers: repeated strings are dictionary-encoded, one-hots are int8
 fixed-size lists, embeddings are float32 fixed-size lists (Parquet stores them as plain lists;
@@ -236,7 +236,7 @@ def _type_name(t: pa.DataType) -> str:
 
 
 def columns_markdown(embedding_dim_name: str = "D") -> str:
-    """The README's table of columns, rendered from :data:`COLUMNS` (a test keeps them equal)."""
+    """The table of columns of docs/store.md, rendered from :data:`COLUMNS` (a test keeps them equal)."""
     lines = ["| column | type | null | meaning |", "| --- | --- | --- | --- |"]
     for c in COLUMNS:
         t = c.type(384)

@@ -2,7 +2,7 @@
 ``realad export --format jsonl``, ``realad show --json``).
 
 JSON has numbers, strings, booleans, null, arrays and objects only; this is how the rest maps
-(the README's "What `query` may touch" section lists it too):
+(docs/store.md, "What `query` may touch", lists it too):
 
 =================================  ==========================================================
 DuckDB / Arrow type                JSON

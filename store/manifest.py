@@ -1,6 +1,6 @@
 """The store's manifest: the one list of committed shards, and the lock that guards its updates.
 
-Layout of a store folder, every path named by a constant here (the README draws the same tree)::
+Layout of a store folder, every path named by a constant here (README.md and docs/store.md draw the same tree)::
 
     STORE/
       manifest.json                  MANIFEST_NAME: the manifest (replaced atomically; readers trust
@@ -20,7 +20,7 @@ Layout of a store folder, every path named by a constant here (the README draws 
         manifest.json                  each with its own manifest ("format": FEATURES_FORMAT)
         part-*.parquet
 
-Versions (the README's "Versions of a store"): ``manifest_version`` (:data:`MANIFEST_VERSION`) is
+Versions (docs/store.md, "Versions"): ``manifest_version`` (:data:`MANIFEST_VERSION`) is
 the layout of ``manifest.json``, ``schema_version`` (``schemas.SCHEMA_VERSION``) the row columns.
 A newer one than this code knows is refused ("upgrade realad-annotate"); an older schema is
 refused with the command that rewrites the store (:data:`UPGRADE_COMMAND`). Both manifests carry

@@ -1,9 +1,15 @@
-"""The README's promises, run: every `realad` command line and every Python snippet in it.
+"""The README's and docs/'s promises, run: every `realad` command line and every Python block in them.
 
 Real-use commands name paths on a user's machine (/data/nuscenes, /models/...); the test maps
 them to fixtures of the same kind (a generated nuScenes / Bench2Drive layout, tiny real
 Qwen2-VL / Qwen2.5-VL models, the MiniCPM-V 2.5 stand-in) and runs the rest of the line as
-written, on the CPU. The install, test, demo and benchmark commands are run by .ci/run.
+written, on the CPU. A command line that is not `realad` (the install, the test lanes, the
+benchmarks, `vllm serve`, `ray start`, ...) must be listed in NOT_RUN with the reason no test
+runs it here; the install, test, demo and benchmark blocks of the README are run by .ci/run.
+
+Order: every `realad annotate` line of every document runs first (README first, then docs/ by
+name: they write the stores the other lines read), then each document's other lines, in the
+order they are written.
 """
 import gzip
 import json
@@ -20,34 +26,116 @@ from PIL import Image
 import schemas.annotation as annotation_schema
 
 REPO = Path(__file__).resolve().parents[1]
-README = (REPO / "README.md").read_text()
+README = REPO / "README.md"
+#: the documents whose commands and Python blocks are run: the README, then docs/*.md by name
+DOCS = [README, *sorted((REPO / "docs").glob("*.md"))]
+DOC_IDS = [str(d.relative_to(REPO)) for d in DOCS]
+
+#: command lines no test runs here, by how they start, and why (each is still checked below: the
+#: markers a pytest line selects exist, a bench line names a bench module, a served folder exists)
+NOT_RUN = {
+    "pip install": "the install: .ci/run runs the README's ci:install block from nothing",
+    "python -m pytest": "a test lane: .ci/run runs the README's ci:test block (its -m markers are checked here)",
+    "python -m bench.": "a benchmark: .ci/run runs the README's ci:bench block (quick forms; the full and GPU "
+                        "forms take minutes to hours or need a GPU)",
+    "vllm serve": "needs a GPU and vLLM's wheels, which these machines lack; the requests realad sends it are "
+                  "checked against tests/serving.py's vLLM double",
+    "ray start": "starts a node of a Ray cluster; the cluster lines run here on the local Ray realad starts",
+    "transformers serve": "the session's demo_server fixture starts this command, on a free port "
+                          "(tests/serving.py, TransformersServe), for every served line",
+}
 
 
-def code_blocks(lang: str) -> list[str]:
-    return re.findall(rf"```{lang}\n(.*?)```", README, flags=re.S)
+def doc_text(doc: Path) -> str:
+    return doc.read_text()
 
 
-def commands(prefix: str = "realad ") -> list[str]:
-    """Command lines of the README's bash blocks (continuations joined, comments dropped)."""
+def code_blocks(text: str, lang: str) -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", text, flags=re.S)
+
+
+def command_lines(text: str) -> list[str]:
+    """Command lines of a document's bash blocks (continuations joined, comments dropped)."""
     out = []
-    for block in code_blocks("bash"):
+    for block in code_blocks(text, "bash"):
         for line in block.replace("\\\n", " ").splitlines():
             line = re.sub(r"\s+#.*$", "", line).strip()
-            if line.startswith(prefix):
+            if line and not line.startswith("#"):
                 out.append(" ".join(line.split()))
     return out
 
 
-def test_readme_column_table_is_the_schema():
-    assert annotation_schema.columns_markdown() in README
+def commands(text: str, prefix: str = "realad ") -> list[str]:
+    return [c for c in command_lines(text) if c.startswith(prefix)]
+
+
+def all_commands(prefix: str = "realad ") -> list[tuple[str, str]]:
+    """(document, command) for every document, README first."""
+    return [(doc_id, c) for doc, doc_id in zip(DOCS, DOC_IDS, strict=True) for c in commands(doc_text(doc), prefix)]
+
+
+def test_the_column_table_in_docs_store_is_the_schema():
+    assert annotation_schema.columns_markdown() in (REPO / "docs" / "store.md").read_text()
 
 
 def test_readme_has_the_ci_blocks_and_ci_reads_them():
     ci = (REPO / ".ci" / "run").read_text()
-    for name in ("install", "test", "demo"):
-        assert f"<!-- ci:{name} -->" in README
+    readme = README.read_text()
+    for name in ("install", "test", "demo", "bench"):
+        assert f"<!-- ci:{name} -->" in readme
         assert f"readme_block {name}" in ci
-    assert "pytest" in README.split("<!-- ci:test -->")[1].split("```")[1]
+    assert "pytest" in readme.split("<!-- ci:test -->")[1].split("```")[1]
+
+
+def _registered_markers() -> set[str]:
+    import tomllib
+
+    ini = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    return {m.split(":")[0].strip() for m in ini["markers"]}
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
+def test_every_command_line_is_run_or_says_why_not(doc):
+    """A command that is not `realad` is in NOT_RUN, and what can be checked of it without running it is."""
+    markers = _registered_markers()
+    for line in command_lines(doc_text(doc)):
+        if line.startswith("realad "):
+            continue
+        why = [reason for start, reason in NOT_RUN.items() if line.startswith(start)]
+        assert why, f"{doc.name}: no test runs `{line}`: run it in tests/test_readme.py or add it to NOT_RUN with why"
+        argv = shlex.split(line)
+        if line.startswith("python -m pytest") and "-m" in argv[3:]:
+            expr = argv[argv.index("-m", 3) + 1]
+            names = set(re.findall(r"[A-Za-z_]\w*", expr)) - {"and", "or", "not"}
+            assert names <= markers, f"{doc.name}: `{line}` selects unregistered markers {names - markers}"
+        if line.startswith("python -m bench."):
+            module = argv[2]
+            assert (REPO / (module.replace(".", "/") + ".py")).is_file(), f"{doc.name}: no module {module}"
+        if line.startswith("transformers serve"):
+            assert (REPO / argv[2]).is_dir(), f"{doc.name}: `{line}` serves a folder that is not in the repo"
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces to hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
+def test_links_and_paths_lead_somewhere(doc):
+    """Every relative link names a file (and a heading) that exists; every repo path in backticks exists."""
+    text = doc_text(doc)
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        if re.match(r"[a-z]+://", target):
+            continue
+        path, _, anchor = target.partition("#")
+        linked = (doc.parent / path).resolve() if path else doc
+        assert linked.exists(), f"{doc.name}: link to {target}: no such file"
+        if anchor:
+            headings = re.findall(r"^#+ (.+)$", linked.read_text(), flags=re.M)
+            assert anchor in {_anchor(h) for h in headings}, f"{doc.name}: link to {target}: no such heading"
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)
+    for path in re.findall(r"`((?:annotate|store|schemas|prompts|bench|tests|docs)/[\w./*-]*)`", prose):
+        assert list(REPO.glob(path.rstrip("/"))), f"{doc.name}: `{path}` is not in the repo"
 
 
 def _write_b2d(root: Path) -> None:
@@ -62,13 +150,13 @@ def _write_b2d(root: Path) -> None:
             Image.new("RGB", (64, 36), (30 * i, 90, 160)).save(img, "JPEG")
 
 
-#: The API key the README's several-servers line reads from $VLLM_API_KEY; its servers check it.
+#: The API key the several-servers lines read from $VLLM_API_KEY; their servers check it.
 README_API_KEY = "sk-readme-0123456789"
 
 
 @pytest.fixture(scope="module")
 def readme_servers(demo_server, demo_nuscenes):
-    """The other servers the README's serving lines name, live on 127.0.0.1: the session's real
+    """The other servers the serving lines name, live on 127.0.0.1: the session's real
     `transformers serve` of the demo model behind key-checking proxies (the several-servers line
     with --api-key-env), and for constrained mode, which transformers serve cannot do, the vLLM
     test double of tests/serving.py (it answers 422 to a field vLLM would not take)."""
@@ -85,9 +173,8 @@ def readme_servers(demo_server, demo_nuscenes):
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory, demo_server, readme_servers):
-    """Stand-ins for a user's machine: datasets, models and servers at the places the README names
-    (a served model: the session's real `transformers serve` of the demo model, tests/serving_fixtures.py)."""
+def user_files(tmp_path_factory):
+    """Stand-ins for the datasets and models at the places the documents name."""
     from standins import write_minicpm_v25_standin
     from tiny_encoder import build_tiny_encoder
 
@@ -111,9 +198,19 @@ def world(tmp_path_factory, demo_server, readme_servers):
         "/models/MiniCPM-Llama3-V-2_5": str(write_minicpm_v25_standin(base / "m" / "minicpm")),
         # a second text encoder of another size than the default (for `realad embed`)
         "/models/all-mpnet-base-v2": str(build_tiny_encoder(base / "m" / "all-mpnet-base-v2")),
-        "http://127.0.0.1:8000/v1": demo_server.url,
         "/data/": str(base / "out") + "/",
         "/shared/": str(base / "shared") + "/",
+    }
+
+
+@pytest.fixture(scope="module")
+def world(user_files, demo_server, readme_servers):
+    """The user's machine: datasets and models (user_files), and servers at the addresses the
+    documents name (a served model: the session's real `transformers serve` of the demo model,
+    tests/serving_fixtures.py)."""
+    return {
+        **user_files,
+        "http://127.0.0.1:8000/v1": demo_server.url,
         **{k: v for k, v in readme_servers.items() if k.startswith(("http", "realad-demo/"))},
         "constrained-server": readme_servers["constrained"],
     }
@@ -140,9 +237,9 @@ def _substitute(cmd: str, world: dict, store: str | None, key: str | None) -> li
 
 
 def _newest_record(path: str) -> str:
-    """The run record a README line calls RUN_ID: the newest in that store (an earlier line wrote it)."""
+    """The run record a line calls RUN_ID: the newest in that store (an earlier line wrote it)."""
     records = sorted(Path(path).parent.glob("*.json"), key=lambda p: p.stat().st_mtime)
-    assert records, f"no run record in {Path(path).parent}: the README replays a run no earlier line made"
+    assert records, f"no run record in {Path(path).parent}: a document replays a run no earlier line made"
     return str(records[-1])
 
 
@@ -152,47 +249,71 @@ def _run(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
                           cwd=cwd, env=env, timeout=600)
 
 
-def test_every_realad_command_in_the_readme_runs(world, readme_servers, tmp_path):
-    cmds = [c for c in commands() if not c.startswith("realad demo")]  # the demo runs in CI and test_demo
-    assert len(cmds) >= 10, cmds
+@pytest.fixture(scope="module")
+def annotated(world, readme_servers, tmp_path_factory):
+    """Every `realad annotate` line of every document, run in order: (the first store, one of its keys, cwd)."""
+    cwd = tmp_path_factory.mktemp("docs-cwd")
+    cmds = [(d, c) for d, c in all_commands("realad annotate")]
+    assert cmds, "no document shows an annotate command"
     stores: list[str] = []
-    for cmd in [c for c in cmds if c.startswith("realad annotate")]:
+    for doc_id, cmd in cmds:
         argv = _substitute(cmd, world, None, None)
-        r = _run(argv, tmp_path)
-        assert r.returncode == 0, f"{cmd}\n{r.stderr[-2000:]}"
+        r = _run(argv, cwd)
+        assert r.returncode == 0, f"{doc_id}: {cmd}\n{r.stderr[-2000:]}"
         if "--store" in argv:  # a --from-run line writes to its record's store
             stores.append(argv[argv.index("--store") + 1])
-    assert stores, "the README shows no annotate command"
+    import store as store_pkg
+
+    with store_pkg.open_store(stores[0]) as st:
+        key = st.sql("SELECT key FROM annotations ORDER BY key LIMIT 1").column("key")[0].as_py()
+    return stores[0], key, cwd
+
+
+def test_every_annotate_line_runs_and_reaches_its_servers(annotated, readme_servers):
+    assert len(all_commands()) >= 10
     # the serving lines reached their servers: both key-checked nodes, and vLLM's constrained dialect
     assert all(n.forwarded > 0 and n.unauthorized == 0 for n in readme_servers["nodes"])
     assert any("structured_outputs" in b for b in readme_servers["vllm"].bodies)
     assert readme_servers["vllm"].rejected == []
-    store = stores[0]
-    import store as store_pkg
 
-    with store_pkg.open_store(store) as st:
-        key = st.sql("SELECT key FROM annotations ORDER BY key LIMIT 1").column("key")[0].as_py()
-    for cmd in [c for c in cmds if not c.startswith("realad annotate")]:
+
+@pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
+def test_every_other_realad_command_runs(doc, world, annotated):
+    store, key, cwd = annotated
+    cmds = [c for c in commands(doc_text(doc)) if not c.startswith(("realad annotate", "realad demo"))]
+    # `realad demo` runs in CI (ci:demo) and in tests/test_demo.py
+    for cmd in cmds:
         argv = _substitute(cmd, world, store, key)
-        r = _run(argv, tmp_path)
-        assert r.returncode == 0, f"{cmd}\n{r.stderr[-2000:]}"
-        assert r.stdout.strip() or (tmp_path / argv[-1]).exists(), f"{cmd} printed nothing"
+        r = _run(argv, cwd)
+        assert r.returncode == 0, f"{doc.name}: {cmd}\n{r.stderr[-2000:]}"
+        assert r.stdout.strip() or (cwd / argv[-1]).exists(), f"{doc.name}: {cmd} printed nothing"
 
 
-def test_every_python_snippet_in_the_readme_runs(world, tmp_path):
-    """The dataloader / memory-buffer examples run against a store made by a real annotate run."""
-    snippets = code_blocks("python")
-    assert snippets, "the README shows no Python API example"
-    store = tmp_path / "readme-store"  # not "store": with an editable install, cwd/store would shadow the package
-    argv = ["realad", "annotate", world["/data/nuscenes"], "--source", "nuscenes", "--version", "v1.0-trainval",
-            "--model", world["/models/Qwen2-VL-2B-Instruct"], "--store", str(store), "--command-mode", "constrained",
-            "--device", "cpu", "--max-new-tokens", "8", "--max-attempts", "1", "--quiet"]
-    r = _run(argv, tmp_path)
+@pytest.fixture(scope="module")
+def snippet_store(user_files, tmp_path_factory):
+    """A store made by a real annotate run (one constrained set), for the Python blocks."""
+    tmp = tmp_path_factory.mktemp("snippets")
+    store = tmp / "readme-store"  # not "store": with an editable install, cwd/store would shadow the package
+    argv = ["realad", "annotate", user_files["/data/nuscenes"], "--source", "nuscenes", "--version", "v1.0-trainval",
+            "--model", user_files["/models/Qwen2-VL-2B-Instruct"], "--store", str(store), "--command-mode",
+            "constrained", "--device", "cpu", "--max-new-tokens", "8", "--max-attempts", "1", "--quiet"]
+    r = _run(argv, tmp)
     assert r.returncode == 0, r.stderr
-    for code in snippets:
-        code = code.replace('"/data/realad-store"', repr(str(store)))
-        code = code.replace('"/data/nuscenes"', repr(world["/data/nuscenes"]))
-        env = dict(os.environ, HF_HUB_OFFLINE="1", REALAD_README_STORE=str(store))
+    return store
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
+def test_every_python_block_runs(doc, user_files, snippet_store, tmp_path):
+    """The dataloader / memory-buffer / reference / eval examples run against a store made by a real annotate run."""
+    for code in code_blocks(doc_text(doc), "python"):
+        code = code.replace('"/data/realad-store"', repr(str(snippet_store)))
+        code = code.replace('"/data/nuscenes"', repr(user_files["/data/nuscenes"]))
+        env = dict(os.environ, HF_HUB_OFFLINE="1", REALAD_README_STORE=str(snippet_store))
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env,
                            timeout=600)
-        assert r.returncode == 0, f"snippet failed:\n{code}\n{r.stderr[-3000:]}"
+        assert r.returncode == 0, f"{doc.name}: block failed:\n{code}\n{r.stderr[-3000:]}"
+
+
+def test_the_readme_and_docs_show_python_and_realad_commands():
+    assert code_blocks(README.read_text(), "python"), "the README shows no Python API example"
+    assert sum(len(code_blocks(doc_text(d), "python")) for d in DOCS) >= 6

@@ -32,13 +32,14 @@ def two_sets(tmp_path):
     return root
 
 
-def test_every_store_path_is_named_beside_the_manifest_and_drawn_in_the_readme():
-    readme = (REPO / "README.md").read_text()
-    tree = readme.split("<!-- store-tree -->")[1].split("```")[1]
+def test_every_store_path_is_named_beside_the_manifest_and_drawn_in_the_readme_and_docs():
+    trees = [(REPO / doc).read_text().split("<!-- store-tree -->")[1].split("```")[1]
+             for doc in ("README.md", "docs/store.md")]
+    assert trees[0] == trees[1], "README.md and docs/store.md draw different store trees"
     for name in ("MANIFEST_NAME", "LOCK_NAME", "SHARD_DIR", "COMPACT_LOCK_NAME", "RUNS_DIR", "REFERENCE_FILE",
                  "FEATURES_DIR"):
         value = getattr(layout, name)
-        assert value in layout.__doc__ and value in tree, name
+        assert value in layout.__doc__ and value in trees[0], name
         assert name in layout.__doc__, name
     import store.memory
     import store.orphans
