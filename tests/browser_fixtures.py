@@ -8,11 +8,14 @@ from pathlib import Path
 
 import pytest
 
+from tests.fixtures.lanes import lane
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu"]
 
 
 @pytest.fixture(scope="module")
+@lane("slow", "browser")
 def browser():
     """One headless Chromium for the module (Debian's executable; playwright downloads nothing)."""
     playwright = pytest.importorskip("playwright.sync_api", reason="playwright is in the dev extra")

@@ -219,7 +219,7 @@ def _manifest_rows(store_dir):
 
 
 @pytest.mark.parametrize("kill_after_rows", [2, 6])
-def test_sigkill_then_rerun_annotates_every_frame_exactly_once(tmp_path, tiny_model, kill_after_rows):
+def test_sigkill_then_rerun_annotates_every_frame_exactly_once(tmp_path, tiny_model, kill_after_rows, sigkill):
     root = tmp_path / "imgs"
     root.mkdir()
     for i in range(12):
@@ -235,7 +235,7 @@ def test_sigkill_then_rerun_annotates_every_frame_exactly_once(tmp_path, tiny_mo
     while _manifest_rows(st) < kill_after_rows and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, "the run finished before it could be killed; make it longer"
-    os.kill(proc.pid, signal.SIGKILL)
+    sigkill(proc.pid)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     done_before = _manifest_rows(st)

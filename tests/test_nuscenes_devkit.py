@@ -16,12 +16,6 @@ from annotate.sources import open_source
 from annotate.sources.nuscenes import official_splits
 
 
-def devkit():
-    from nuscenes.nuscenes import NuScenes  # fails the test when the dev dependency is missing
-
-    return NuScenes
-
-
 def devkit_frames(nusc):
     """(sample token -> CAM_FRONT image path, scene name -> sample tokens in sample.next order), per the devkit."""
     paths, order = {}, defaultdict(list)
@@ -44,8 +38,8 @@ def png_bytes(shade: int) -> bytes:
 @pytest.mark.parametrize("version,sweeps,channels", [("v1.0-mini", 2, ("CAM_BACK",)),
                                                      ("v1.0-trainval", 5, ("CAM_BACK",)),
                                                      ("v1.0-mini", 0, ())])
-def test_reader_matches_devkit(tmp_path, version, sweeps, channels):
-    NuScenes = devkit()
+def test_reader_matches_devkit(tmp_path, version, sweeps, channels, nuscenes_devkit):
+    NuScenes = nuscenes_devkit
     scenes = [[Image.new("RGB", (32, 18), (i * 30, 0, s * 60)) for i in range(n)] for s, n in enumerate((4, 1, 3))]
     scenes.append([png_bytes(10), png_bytes(200)])
     tokens = write_nuscenes_layout(tmp_path, scenes, version=version, seed=11, sweeps_per_interval=sweeps,
@@ -70,9 +64,9 @@ def test_reader_matches_devkit(tmp_path, version, sweeps, channels):
     assert list(ours) == sorted(order)  # scenes come in name order
 
 
-def test_devkit_sees_a_complete_dataset(tmp_path):
+def test_devkit_sees_a_complete_dataset(tmp_path, nuscenes_devkit):
     """Every table the devkit loads is there and linked: annotations, instances, logs, maps, sweeps."""
-    NuScenes = devkit()
+    NuScenes = nuscenes_devkit
     tokens = write_nuscenes_layout(tmp_path, [[Image.new("RGB", (32, 18))] * 3], seed=2)
     nusc = NuScenes(version="v1.0-mini", dataroot=str(tmp_path), verbose=False)
     for table in nusc.table_names:
@@ -92,7 +86,7 @@ def test_devkit_sees_a_complete_dataset(tmp_path):
     assert nusc.get("map", log["map_token"])["mask"].mask().shape == (16, 16)
 
 
-def test_vendored_official_splits_match_devkit():
+def test_vendored_official_splits_match_devkit(nuscenes_devkit):
     from nuscenes.utils.splits import create_splits_scenes
 
     assert official_splits() == create_splits_scenes()

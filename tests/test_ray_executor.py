@@ -8,7 +8,6 @@ a rerun; Ray missing; a bad --ray-address; Ray flags without --executor ray.
 """
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +21,7 @@ ray = pytest.importorskip("ray")
 
 import store  # noqa: E402 - only once Ray is known to be there
 from annotate.engine import AnnotateConfig, run_annotate  # noqa: E402
+from tests.fixtures.lanes import lane  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 #: short answers make the command prompt fail and regenerate with seeds (the runs stay quick)
@@ -31,6 +31,7 @@ WORKER_TITLE = b"MapBatches(AnnotateWorker)"
 
 
 @pytest.fixture(scope="module")
+@lane("slow", "ray")
 def ray_cluster():
     """A local Ray for the module: this process is its first driver, CLI runs attach to its address."""
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
@@ -126,7 +127,7 @@ def test_ray_stores_the_rows_a_local_run_stores(ray_cluster, demo_nuscenes, loca
 
 
 def test_a_worker_sigkilled_mid_run_is_replaced_and_every_frame_is_stored_once(ray_cluster, demo_nuscenes,
-                                                                             local_store, tmp_path):
+                                                                             local_store, tmp_path, sigkill):
     root, keys = demo_nuscenes
     out = tmp_path / "store"
     proc = _cli(*_ray_args(root, out, ray_cluster, "--frames-per-task", 2))
@@ -135,7 +136,7 @@ def test_a_worker_sigkilled_mid_run_is_replaced_and_every_frame_is_stored_once(r
     while killed is None and proc.poll() is None and time.monotonic() < deadline:
         busy = _busy_workers()
         if busy:
-            os.kill(busy[0], signal.SIGKILL)  # mid-task: its frames are redone by the replacement
+            sigkill(busy[0])  # mid-task: its frames are redone by the replacement
             killed = busy[0]
         time.sleep(0.2)
     _, stderr = proc.communicate(timeout=500)
@@ -152,21 +153,28 @@ def test_a_worker_sigkilled_mid_run_is_replaced_and_every_frame_is_stored_once(r
     assert len(record["executor"]["worker_processes"]) >= 2  # the killed worker's replacement reported too
 
 
-def test_a_frame_that_keeps_killing_its_worker_gets_an_error_row_and_its_task_mates_are_annotated(
-        ray_cluster, demo_nuscenes, local_store, tmp_path):
+@pytest.fixture()
+@lane("slow", "ray", "crash")
+def killing_worker():
+    """``killing_worker(key)``: a worker class whose process SIGKILLs itself on that frame (tests/ray_faults.py)."""
     import ray_faults
 
+    ray.cloudpickle.register_pickle_by_value(ray_faults)  # the workers cannot import the tests folder
+    return ray_faults.killing_worker
+
+
+def test_a_frame_that_keeps_killing_its_worker_gets_an_error_row_and_its_task_mates_are_annotated(
+        ray_cluster, demo_nuscenes, local_store, tmp_path, killing_worker):
     from annotate.executors.ray import RayExecutor
     from annotate.sources import open_source
 
-    ray.cloudpickle.register_pickle_by_value(ray_faults)  # the workers cannot import the tests folder
     root, _ = demo_nuscenes
     frames = [f.key for f in open_source("nuscenes", str(root), version="v1.0-mini").frames()][:6]  # what --limit 6 takes
     killer = frames[1]
     out = tmp_path / "store"
     cfg = _cfg(root, out, limit=6)
     ex = RayExecutor(workers=1, cpus_per_worker=0.5, frames_per_task=3, task_retries=1,
-                     worker_class=ray_faults.killing_worker(killer))
+                     worker_class=killing_worker(killer))
     summary = run_annotate(cfg, executor=ex)
     rows = _rows(out)
     assert summary.processed == 6 and len(rows) == 6 and sorted(_stored_keys(out)) == sorted(rows)
@@ -178,7 +186,7 @@ def test_a_frame_that_keeps_killing_its_worker_gets_an_error_row_and_its_task_ma
     assert record["executor"]["frames_lost"] == 1 and record["executor"]["frames_sent_alone"] == 3
 
 
-def test_the_driver_sigkilled_then_rerun_stores_every_frame_once(ray_cluster, demo_nuscenes, tmp_path):
+def test_the_driver_sigkilled_then_rerun_stores_every_frame_once(ray_cluster, demo_nuscenes, tmp_path, sigkill):
     root, keys = demo_nuscenes
     out = tmp_path / "store"
     args = _ray_args(root, out, ray_cluster, "--frames-per-task", 2, "--frames-per-shard", 2)
@@ -190,7 +198,7 @@ def test_the_driver_sigkilled_then_rerun_stores_every_frame_once(ray_cluster, de
             break
         time.sleep(0.1)
     assert proc.poll() is None, "the run ended before it could be killed: " + proc.communicate()[1][-2000:]
-    proc.send_signal(signal.SIGKILL)
+    sigkill(proc.pid)
     proc.communicate()
     first = len(_stored_keys(out))
     assert 0 < first < len(keys)

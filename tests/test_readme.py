@@ -24,6 +24,7 @@ import pytest
 from PIL import Image
 
 import schemas.annotation as annotation_schema
+from tests.fixtures.lanes import lane
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -250,6 +251,7 @@ def _run(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
+@lane("slow", "ray")  # the cluster lines start a local Ray (their servers: demo_server, through world)
 def annotated(world, readme_servers, tmp_path_factory):
     """Every `realad annotate` line of every document, run in order: (the first store, one of its keys, cwd)."""
     cwd = tmp_path_factory.mktemp("docs-cwd")
@@ -290,6 +292,7 @@ def test_every_other_realad_command_runs(doc, world, annotated):
 
 
 @pytest.fixture(scope="module")
+@lane("slow")  # a real annotate run, then each block in a fresh interpreter (torch, a DataLoader with workers)
 def snippet_store(user_files, tmp_path_factory):
     """A store made by a real annotate run (one constrained set), for the Python blocks."""
     tmp = tmp_path_factory.mktemp("snippets")

@@ -133,7 +133,7 @@ def test_second_encoder_of_another_size(tmp_path, tiny_encoder_dir, tiny_encoder
     assert not (tmp_path / "x").exists()
 
 
-def test_sigkill_mid_run_then_rerun_completes_every_row_once(tmp_path, tiny_encoder_dir, tiny_encoder_st):
+def test_sigkill_mid_run_then_rerun_completes_every_row_once(tmp_path, tiny_encoder_dir, tiny_encoder_st, sigkill):
     keys = [f"tok-{i}" for i in range(1200)]
     dim = 8
 
@@ -153,7 +153,7 @@ def test_sigkill_mid_run_then_rerun_completes_every_row_once(tmp_path, tiny_enco
             if m is not None and len(m.shards) >= 3:
                 break
             time.sleep(0.005)
-        proc.send_signal(signal.SIGKILL)
+        sigkill(proc.pid)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:

@@ -81,9 +81,8 @@ def turning_path(rng: random.Random):
     return motion
 
 
-def test_direction_matches_vads_rule_through_the_devkit(tmp_path):
-    from nuscenes.nuscenes import NuScenes  # fails the test when the dev dependency is missing
-
+def test_direction_matches_vads_rule_through_the_devkit(tmp_path, nuscenes_devkit):
+    NuScenes = nuscenes_devkit
     rng = random.Random(5)
     lengths = [12, 9, 7, 4, 1, 15, 10, 8]
     scenes = [[Image.new("RGB", (16, 9), (20 * i, 40, 90)) for i in range(n)] for n in lengths]

@@ -15,7 +15,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from serving import FaultProxy, TransformersServe, free_port, image_of, prompt_of
+from serving import FaultProxy, free_port, image_of, prompt_of
 
 import store
 
@@ -188,11 +188,12 @@ def test_a_server_that_is_not_there_refuses_at_start_in_one_line(demo_nuscenes, 
     assert not (tmp_path / "st").exists()  # refused before the store, the encoder or anything else
 
 
-def test_server_killed_mid_run_then_rerun_with_retry_errors_completes_the_set(demo_server, demo_nuscenes, tmp_path):
+def test_server_killed_mid_run_then_rerun_with_retry_errors_completes_the_set(demo_server, demo_nuscenes, tmp_path,
+                                                                             server_to_kill):
     """A real `transformers serve` SIGKILLed after its 8th answer; the rerun goes to another server
     (the set's identity does not depend on the URL) and completes the set."""
     root, keys = demo_nuscenes
-    victim = TransformersServe(log_path=tmp_path / "victim.log").start()
+    victim = server_to_kill
     try:
         def kill() -> None:
             victim.kill()
