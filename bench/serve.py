@@ -5,7 +5,7 @@
     python -m bench.serve --server http://127.0.0.1:8000/v1 --frames 512 --device cuda --hf-model PATH  # vLLM on a GPU
 
 Without ``--server`` it starts ``transformers serve`` of the bundled demo model on CPU on a free
-loopback port (tests/serving.py's launcher) and stops it at the end. The frames are the demo's
+loopback port (tests/fixtures/serving.py's launcher) and stops it at the end. The frames are the demo's
 generated 1600x900 front-camera scenes in the nuScenes layout.
 
 1. Throughput, measured in one run, interleaved ``--repeats`` times (best of each, the machine may
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
         paths = [f.image_path for f in open_source("nuscenes", root, version="v1.0-mini").frames()][: args.frames]
         url = args.server
         if url is None:
-            from tests.serving import TransformersServe
+            from tests.fixtures.serving import TransformersServe
 
             server = TransformersServe(log_path=work / "transformers-serve.log").start()
             url = server.url

@@ -1,5 +1,13 @@
-"""Shared test setup: no network, ever; the shared fixtures; the lanes a test's fixtures put it in."""
+"""Shared test setup: no network, ever; the shared fixtures; the lanes a test's fixtures put it in.
+
+The tests mirror the packages (tests/annotate/, tests/store/, tests/planner/, tests/schemas/,
+tests/prompts/, tests/docs/ for the README and docs/ runners); what they share lives in
+tests/fixtures/, which is put on ``sys.path`` here, so a test imports a helper by its name
+(``from store_rows import make_table``, ``from serving import FaultProxy``) from any folder.
+"""
 import os
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -8,20 +16,17 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-# a real headless Chromium (Debian's, driven by playwright) for the page tests (tests/browser_fixtures.py)
-from browser_fixtures import browser  # noqa: E402,F401
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
 
-# a real `transformers serve` and the demo dataset, shared by the whole session (tests/serving_fixtures.py)
-from serving_fixtures import demo_nuscenes, demo_server, server_to_kill  # noqa: E402,F401
-
-# a second, tiny text encoder (another size than the default), built offline (tests/tiny_encoder.py)
-from tiny_encoder import tiny_encoder_dir, tiny_encoder_st  # noqa: E402,F401
-
-from tests.fixtures.lanes import marks_for  # noqa: E402
+from lanes import marks_for  # noqa: E402
 
 pytest_plugins = [
-    "tests.fixtures.processes",  # SIGKILL, for the crash tests
-    "tests.fixtures.devkit",  # the official nuscenes-devkit
+    "serving_fixtures",  # one real `transformers serve` and the demo dataset for the session; a server to kill
+    "browser_fixtures",  # a real headless Chromium (Debian's, driven by playwright) for the page tests
+    "tiny_models",  # tiny real VLMs and a second, tiny text encoder, built once per session
+    "process_fixtures",  # SIGKILL, for the crash tests
+    "devkit_fixtures",  # the official nuscenes-devkit
 ]
 
 
@@ -30,5 +35,5 @@ def pytest_collection_modifyitems(config, items):
     """Markers from the fixtures each test uses (tests/fixtures/lanes.py): `slow` and what it starts,
     before `-m` selects by them."""
     for item in items:
-        for name in marks_for(item.fixturenames):
+        for name in marks_for(item.fixturenames, [m.name for m in item.iter_markers()]):
             item.add_marker(getattr(pytest.mark, name))

@@ -4,7 +4,7 @@
 its key frame and :data:`FUTURE_SAMPLES` lead-out samples (3 s at 2 Hz, LIDAR_TOP only), with ego
 poses that follow :func:`ego_motion` of the scene's commands. ``realad reference`` on that layout
 then reads back the scene's direction, speed and emergency from the motion alone (tested in
-``tests/test_reference.py``), as it reads a real drive.
+``tests/annotate/test_reference.py``), as it reads a real drive.
 
 The motion of one scene, from its start pose (x forward, y left, metres, seconds):
 

@@ -8,7 +8,7 @@ writer: the code path of a real run), prints the run summary, a few stored rows 
 compare with the scenes' own commands, and the next commands to try.
 
 The helpers that ask the demo model about scenes and score its answers (:func:`ask_commands`,
-:func:`agreement`) are shared by ``bench/demo_quality.py`` and ``tests/test_demo.py``.
+:func:`agreement`) are shared by ``bench/demo_quality.py`` and ``tests/annotate/test_demo.py``.
 """
 from __future__ import annotations
 

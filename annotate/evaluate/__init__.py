@@ -25,7 +25,7 @@ annotation, reference) for a closer look (``realad show STORE KEY``).
 
 The package: :mod:`annotate.evaluate.metrics` (the figures of a confusion matrix),
 :mod:`annotate.evaluate.results` (the report objects and their text), :mod:`annotate.evaluate.compare`
-(the comparison). Everything is computed with numpy from the confusion matrix; ``tests/test_evaluate.py`` checks
+(the comparison). Everything is computed with numpy from the confusion matrix; ``tests/annotate/test_evaluate.py`` checks
 the figures against scikit-learn. Store rows are read once per set through DuckDB
 (:meth:`store.Store.sql` over the ``annotations`` view) and joined to the reference with Arrow,
 so a few million frames cost seconds.

@@ -1,6 +1,6 @@
 """``nuscenes`` source: the CAM_FRONT key frame of every nuScenes sample, keyed by the sample token.
 
-Reads the v1.0 JSON tables directly (no devkit at run time; ``tests/test_nuscenes_devkit.py`` checks this
+Reads the v1.0 JSON tables directly (no devkit at run time; ``tests/annotate/test_nuscenes_devkit.py`` checks this
 reader against the official devkit). The front frame of a sample is the ``sample_data`` record with
 ``is_key_frame`` true whose ``calibrated_sensor -> sensor.channel`` is ``CAM_FRONT``; walking
 ``sample_data.next`` would step into sweeps, so samples are walked through ``sample.next`` instead.

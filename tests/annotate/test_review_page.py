@@ -5,7 +5,7 @@ figures computed here by hand (Wilson intervals and Cohen's kappa from their for
 a note stays text; reviewed cards are marked once the store keeps the verdicts.
 
 Run as a script, it writes the docs' picture of review mode from a store:
-``PYTHONPATH=tests python tests/annotate/test_review_page.py STORE docs/review.png [realad report options]``
+``PYTHONPATH=tests/fixtures python tests/annotate/test_review_page.py STORE docs/review.png [realad report options]``
 (the demo store ``realad-demo/store`` with ``--reference-root realad-demo/nuscenes --source nuscenes
 --version v1.0-mini``).
 """
@@ -247,7 +247,7 @@ def test_screenshot_of_review_mode(browser, page_file, tmp_path):
         assert len(im.convert("RGB").resize((140, 86)).getcolors(maxcolors=1 << 16) or []) > 100
 
 
-if __name__ == "__main__":  # PYTHONPATH=tests python tests/annotate/test_review_page.py STORE OUT.png [options]
+if __name__ == "__main__":  # PYTHONPATH=tests/fixtures python tests/annotate/test_review_page.py STORE OUT.png [options]
     from PIL import Image
     from playwright.sync_api import sync_playwright
 

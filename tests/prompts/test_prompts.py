@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 import prompts
 from annotate.cli import app
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 #: CI clones the repository into a folder beside ``shared/``, which holds the paper's LaTeX.
 PAPER = REPO.parent / "shared" / "paper" / "000_917cbe8142743e8b.txt"
 BUNDLED = {"paper_strategy": "Strategy Prompt", "paper_command": "Command Prompt",

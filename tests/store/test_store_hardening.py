@@ -24,7 +24,7 @@ from store.dataloader import AnnotationDataset
 from store.manifest import LOCK_NAME, read_manifest
 from store.orphans import compaction_lock
 
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).resolve().parents[1] / "fixtures"  # the helpers (store_rows.py) its subprocesses import
 DIM = 8
 
 _WRITER = textwrap.dedent("""
@@ -371,14 +371,14 @@ _COMPACT_CHILD = textwrap.dedent("""
 """)
 
 
-def _killed_compaction(root: Path, when: str) -> None:
+def _killed_compaction(root: Path, when: str, sigkill) -> None:
     proc = subprocess.Popen([sys.executable, "-c", _COMPACT_CHILD, str(root), when], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline().strip()
         assert line in ("written", "deleting"), (line, proc.stderr.read() if proc.poll() is not None else "")
     finally:
-        proc.kill()  # SIGKILL
+        sigkill(proc.pid)
         proc.wait(timeout=30)
         proc.stdout.close()
         proc.stderr.close()
@@ -401,11 +401,11 @@ def _shard_folder(root: Path) -> set[str]:
 
 @pytest.mark.parametrize("when", ["before-swap", "while-deleting"])
 @pytest.mark.parametrize("cleaner", ["compact", "verify --fix"])
-def test_a_sigkilled_compaction_leaves_nothing_the_next_run_does_not_remove(tmp_path, when, cleaner):
+def test_a_sigkilled_compaction_leaves_nothing_the_next_run_does_not_remove(tmp_path, when, cleaner, sigkill):
     query = _many_small_shards(tmp_path)
     with open_store(tmp_path) as st:
         before = st.sql(query)
-    _killed_compaction(tmp_path, when)
+    _killed_compaction(tmp_path, when, sigkill)
     leftovers = _shard_folder(tmp_path) - _listed_files(tmp_path)
     assert leftovers, "the kill left nothing behind: the test did not test what it claims"
     with open_store(tmp_path) as st:

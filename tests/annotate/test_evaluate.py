@@ -1,6 +1,6 @@
 """`realad eval` and annotate.evaluate: figures checked against scikit-learn, on real stores.
 
-Stores are written with the real StoreWriter (rows from tests/store_rows.py, made nuScenes-like);
+Stores are written with the real StoreWriter (rows from tests/fixtures/store_rows.py, made nuScenes-like);
 references are tables in the shape annotate.reference gives (key, dataset, the four categories,
 measured floats), built here by hand so every expected count is known.
 """

@@ -2,7 +2,7 @@
 stored vectors; the encoder is the store's own (found through its run records), loaded only when used,
 and refused with one clear line when it is not available.
 
-The store's embeddings are made here by a tiny offline encoder (tests/tiny_encoder.py) loaded with
+The store's embeddings are made here by a tiny offline encoder (tests/fixtures/tiny_encoder.py) loaded with
 sentence-transformers directly, not through the project's code, so the oracle is independent."""
 from __future__ import annotations
 

@@ -1,7 +1,9 @@
 """annotate.backends: the hf backend on real tiny Qwen2-VL / Qwen2.5-VL models, constrained decoding,
 seeded reproducibility, clear errors, and the remote-code backends through transformers' real
-trust_remote_code loading of local stand-in folders (tests/standins)."""
+trust_remote_code loading of local stand-in folders (tests/fixtures/standins)."""
 from __future__ import annotations
+
+import shutil
 
 import numpy as np
 import pytest
@@ -14,7 +16,6 @@ import annotate.backends as backends
 import schemas
 from annotate.backends import BackendError, GenRequest, get_backend, resolve_model
 from annotate.backends.constrained import CommandTrie
-from annotate.demo.tiny import build_tiny_vlm
 from prompts import load_prompt
 
 CANONICAL = {schemas.format_command(c) for c in schemas.ALL_COMBINATIONS}
@@ -23,9 +24,8 @@ COMMAND = load_prompt("paper_command").text
 
 
 @pytest.fixture(scope="session")
-def tiny_models(tmp_path_factory) -> dict[str, str]:
-    root = tmp_path_factory.mktemp("backend-models")
-    return {arch: str(build_tiny_vlm(root / arch, arch=arch, seed=11)) for arch in ("qwen2_vl", "qwen2_5_vl")}
+def tiny_models(tiny_vlm) -> dict[str, str]:
+    return {arch: tiny_vlm(arch, seed=11) for arch in ("qwen2_vl", "qwen2_5_vl")}
 
 
 @pytest.fixture(scope="session")
@@ -145,8 +145,8 @@ def test_max_pixels_changes_image_tokens(tiny_models):
         small.generate([GenRequest(image, "x", max_new_tokens=0)])
 
 
-def test_padding_forced_left_even_if_saved_right(tmp_path):
-    path = build_tiny_vlm(tmp_path / "m", seed=1)
+def test_padding_forced_left_even_if_saved_right(tmp_path, tiny_vlm):
+    path = shutil.copytree(tiny_vlm(seed=1), tmp_path / "m")  # a copy: the test saves into the folder
     processor = AutoProcessor.from_pretrained(path)
     processor.tokenizer.padding_side = "right"
     processor.save_pretrained(path)
@@ -220,7 +220,7 @@ def test_remote_code_backend_refuses_without_flag(standin_folders, name):
 @pytest.mark.parametrize("name", list(STANDINS))
 def test_remote_code_backend_answers_through_model_chat(standin_folders, name):
     backend = get_backend(name, standin_folders[name], trust_remote_code=True, temperature=1.5, top_p=1.0)
-    # loaded from the folder's own code by transformers, not imported from tests/standins
+    # loaded from the folder's own code by transformers, not imported from tests/fixtures/standins
     assert type(backend.model).__module__.startswith("transformers_modules.")
     colours = [(250, 10, 10), (10, 10, 250), (10, 250, 10), (128, 128, 128)]
     images = [Image.new("RGB", (40, 30), c) for c in colours]

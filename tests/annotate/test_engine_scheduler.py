@@ -8,7 +8,7 @@
 
 Served runs go to the tests' own loopback double of a vLLM server (``serving.RecordingServer``,
 no model: answers are instant and valid) behind the tests' fault proxy; the hf run uses a real
-tiny Qwen2-VL. The text encoder is the tiny real one (tests/tiny_encoder.py).
+tiny Qwen2-VL. The text encoder is the tiny real one (tests/fixtures/tiny_encoder.py).
 """
 from __future__ import annotations
 
@@ -123,11 +123,10 @@ def test_frames_in_progress_stay_within_the_window(tmp_path, encoder):
     assert most[0] <= ctx.window + 2 * 6 + 4 * 8 + 8 + 1, most[0]
 
 
-def test_hf_batches_are_one_prompt_kind_of_batch_size(tmp_path, encoder):
+def test_hf_batches_are_one_prompt_kind_of_batch_size(tmp_path, encoder, tiny_vlm):
     from annotate.backends import get_backend
-    from annotate.demo.tiny import build_tiny_vlm
 
-    model = str(build_tiny_vlm(tmp_path / "tiny", seed=5))
+    model = tiny_vlm("qwen2_vl", seed=5)
     root = _folder(tmp_path / "imgs", 10)
     cfg = AnnotateConfig(root=str(root), store=str(tmp_path / "st"), model=model, source="folder", batch_size=4,
                          max_attempts=2, progress=False, backend_options={"device": "cpu", "max_new_tokens": 6})

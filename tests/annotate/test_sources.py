@@ -22,7 +22,7 @@ from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.sources import SOURCES, Frame, SourceError, open_source
 from annotate.sources.nuscenes import official_splits
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def tiny_image(shade: int, size=(16, 9)) -> Image.Image:

@@ -3,7 +3,7 @@ playwright; no browser is downloaded), over a real store with real JPEGs, hostil
 and an unreadable image, two annotation sets and a reference.
 
 Run as a script, it writes the README's picture from a store (the same browser code the tests use):
-``python tests/test_report.py STORE docs/report.png`` (the demo store: ``realad-demo/store``).
+``PYTHONPATH=tests/fixtures python tests/annotate/test_report.py STORE docs/report.png`` (the demo store: ``realad-demo/store``).
 """
 from __future__ import annotations
 
@@ -415,7 +415,7 @@ def test_a_store_whose_shards_are_all_unreadable_reports_with_skip_bad(browser, 
         opened.close()
 
 
-if __name__ == "__main__":  # python tests/test_report.py STORE OUT.png [realad report options]: the README's picture
+if __name__ == "__main__":  # PYTHONPATH=tests/fixtures python tests/annotate/test_report.py STORE OUT.png [realad report options]: the README's picture
     from playwright.sync_api import sync_playwright
 
     store_dir, png_out = Path(sys.argv[1]), Path(sys.argv[2])

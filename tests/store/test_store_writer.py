@@ -4,7 +4,6 @@ from __future__ import annotations
 import datetime as dt
 import os
 import random
-import signal
 import subprocess
 import sys
 import textwrap
@@ -23,7 +22,7 @@ from store import StoreMismatchError, StoreWriter, compact, open_store, pending
 from store.manifest import read_manifest
 
 DIM = 8
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).resolve().parents[1] / "fixtures"  # the helpers (store_rows.py) its subprocesses import
 T0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 
 
@@ -287,7 +286,7 @@ def test_reader_process_always_sees_whole_shards_while_a_writer_writes(tmp_path)
     assert last == rows * shards
 
 
-def test_writer_killed_mid_shard_leaves_a_readable_store(tmp_path):
+def test_writer_killed_mid_shard_leaves_a_readable_store(tmp_path, sigkill):
     rng = random.Random(1234)
     rows, dim = 12000, 256  # ~12 MB shards: a write lasts long enough to be killed inside it
     for attempt in range(4):
@@ -297,7 +296,7 @@ def test_writer_killed_mid_shard_leaves_a_readable_store(tmp_path):
             while line and not line.startswith("writing"):
                 line = proc.stdout.readline()
         time.sleep(rng.uniform(0.005, 0.05))
-        proc.send_signal(signal.SIGKILL)
+        sigkill(proc.pid)
         proc.wait(timeout=30)
         proc.stdout.close()
         proc.stderr.close()

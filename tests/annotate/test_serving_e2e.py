@@ -1,10 +1,10 @@
 """``realad annotate --backend openai`` end to end, through the real CLI, against a real server.
 
-The server is ``transformers serve`` of the bundled demo model on 127.0.0.1 (tests/serving.py);
+The server is ``transformers serve`` of the bundled demo model on 127.0.0.1 (tests/fixtures/serving.py);
 faults come from the tests' own proxy in front of it (:class:`serving.FaultProxy`), and "a server
 killed mid-run" is a real SIGKILL of a real ``transformers serve`` process. The data is the demo's
 own generated nuScenes layout. Only the vLLM / SGLang dialects use a test double
-(tests/test_serving_dialects.py), because neither server can run here.
+(tests/annotate/test_serving_dialects.py), because neither server can run here.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from serving import FaultProxy, free_port, image_of, prompt_of
 
 import store
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MAX_PIXELS = 40_000  # a little above the demo model's own budget (32,000): the server still resizes
 
 

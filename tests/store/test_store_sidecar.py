@@ -19,7 +19,7 @@ from store import StoreWriter, compact, open_store
 from store.manifest import read_manifest
 
 DIM = 8
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).resolve().parents[1] / "fixtures"  # the helpers (store_rows.py) its subprocesses import
 KEYS = [f"k{i:04d}" for i in range(300)]
 INVALID = ["k0003", "k0150"]
 FIELDS = ("strategy_embedding", "command_onehot", "strategy_valid", "present")
@@ -167,6 +167,7 @@ _KILLED_WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.crash  # the writer SIGKILLs itself (no fixture can tell)
 def test_sigkill_between_sidecar_and_manifest_leaves_a_readable_store(root):
     want = lookup_all(root)
     before = read_manifest(root).shards

@@ -325,7 +325,7 @@ def _without(cat, opt):
 INVALID_PROBS = {
     "empty": ("", ["empty answer"]),
     "no json": ("Emergency Control: NO_ACTION", ["no JSON object found"]),
-    "echoed placeholder": (Path(__file__).resolve().parents[1].joinpath("prompts", "paper_command_probs.txt")
+    "echoed placeholder": (Path(__file__).resolve().parents[2].joinpath("prompts", "paper_command_probs.txt")
                            .read_text().split("Output Format")[1], ["not valid JSON", "<probability>"]),
     "trailing comma": (PAPER_PROBS.replace("0.8\n", "0.8,\n"), ["not valid JSON"]),
     "unclosed": (PAPER_PROBS[:-1], ["no complete JSON object", "character 0 is never closed"]),

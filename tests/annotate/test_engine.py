@@ -17,16 +17,15 @@ from PIL import Image
 
 import schemas
 import store
-from annotate.demo.tiny import build_tiny_vlm
 from annotate.engine import AnnotateConfig, AnnotateError, derive_seed, part_of, run_annotate
 from store.encoder import load_encoder
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    return str(build_tiny_vlm(tmp_path_factory.mktemp("tiny") / "qwen2vl", seed=3))
+def tiny_model(tiny_vlm):
+    return tiny_vlm("qwen2_vl", seed=3)
 
 
 @pytest.fixture(scope="module")

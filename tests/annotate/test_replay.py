@@ -8,7 +8,6 @@ import dataclasses
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -25,11 +24,10 @@ from annotate.cli import app
 from annotate.cli.annotate import ANNOTATE_FIELDS
 from annotate.cli.fields import field_default, field_docs, undocumented
 from annotate.config import RayOptions
-from annotate.demo.tiny import build_tiny_vlm
 from annotate.engine import AnnotateConfig, AnnotateError
 from annotate.replay import read_run_config, replay_config
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ENV = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", COLUMNS="250")
 CLASSES = {"": AnnotateConfig, "backend_options": ServedOptions, "executor_options": RayOptions}
 
@@ -40,8 +38,8 @@ def _cli(*args, **kw):
 
 
 @pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    return str(build_tiny_vlm(tmp_path_factory.mktemp("tiny") / "qwen2vl", seed=3))
+def tiny_model(tiny_vlm):
+    return tiny_vlm("qwen2_vl", seed=3)
 
 
 @pytest.fixture()
@@ -163,7 +161,7 @@ def _records(st: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted((st / "runs").glob("*.json"))]
 
 
-def test_sigkilled_run_replayed_from_its_record_finishes_every_frame_once(tmp_path, frames, tiny_model):
+def test_sigkilled_run_replayed_from_its_record_finishes_every_frame_once(tmp_path, frames, tiny_model, sigkill):
     st = tmp_path / "store"
     args = ["annotate", str(frames), "--source", "folder", "--model", tiny_model, "--store", str(st), "--device", "cpu",
             "--max-new-tokens", "16", "--max-attempts", "2", "--batch-size", "2", "--frames-per-shard", "2", "--seed", "7",
@@ -174,7 +172,7 @@ def test_sigkilled_run_replayed_from_its_record_finishes_every_frame_once(tmp_pa
     while _manifest_rows(st) < 2 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, "the run finished before it could be killed; make it longer"
-    os.kill(proc.pid, signal.SIGKILL)
+    sigkill(proc.pid)
     proc.wait()
     assert 2 <= _manifest_rows(st) < 10
     (killed,) = _records(st)

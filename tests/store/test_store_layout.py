@@ -17,7 +17,7 @@ from store.memory import _feature_dir, add_features
 from store.runs import RunRecord, read_run_record
 from store.writer import StoreWriter
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DIM = 8
 KEYS = [f"k{i}" for i in range(5)]
 

@@ -1,5 +1,5 @@
 """`realad annotate --executor ray`: a real local Ray (one start for the module, fractional CPUs for the
-actors), the bundled demo model and the demo dataset (tests/serving_fixtures.py).
+actors), the bundled demo model and the demo dataset (tests/fixtures/serving_fixtures.py).
 
 Ray against local (same rows but run_id and created_at, regenerations included); a worker process
 SIGKILLed mid-run, then every frame exactly once; a frame that keeps killing its worker, stored with
@@ -19,11 +19,12 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from lanes import lane  # noqa: E402
+
 import store  # noqa: E402 - only once Ray is known to be there
 from annotate.engine import AnnotateConfig, run_annotate  # noqa: E402
-from tests.fixtures.lanes import lane  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 #: short answers make the command prompt fail and regenerate with seeds (the runs stay quick)
 GEN = {"max_new_tokens": 8, "device": "cpu"}
 ATTEMPTS = 2
@@ -156,7 +157,7 @@ def test_a_worker_sigkilled_mid_run_is_replaced_and_every_frame_is_stored_once(r
 @pytest.fixture()
 @lane("slow", "ray", "crash")
 def killing_worker():
-    """``killing_worker(key)``: a worker class whose process SIGKILLs itself on that frame (tests/ray_faults.py)."""
+    """``killing_worker(key)``: a worker class whose process SIGKILLs itself on that frame (tests/fixtures/ray_faults.py)."""
     import ray_faults
 
     ray.cloudpickle.register_pickle_by_value(ray_faults)  # the workers cannot import the tests folder

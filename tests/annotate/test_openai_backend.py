@@ -3,7 +3,7 @@ servers, retries on another server, servers going down, image shrinking.
 
 The servers are the tests' own loopback doubles of vLLM / SGLang (``serving.RecordingServer``:
 neither can run here), behind the tests' fault proxy where faults are wanted; the end-to-end
-runs against a real ``transformers serve`` are in tests/test_serving_e2e.py.
+runs against a real ``transformers serve`` are in tests/annotate/test_serving_e2e.py.
 """
 from __future__ import annotations
 

@@ -23,7 +23,7 @@ from annotate.demo.nuscenes_layout import write_nuscenes_layout
 from annotate.engine import AnnotateConfig, AnnotateError, RunSummary, count_row
 from annotate.sources import open_source
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _realad(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:

@@ -21,16 +21,22 @@ import sys
 from pathlib import Path
 
 import pytest
+from lanes import lane
 from PIL import Image
 
 import schemas.annotation as annotation_schema
-from tests.fixtures.lanes import lane
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 README = REPO / "README.md"
-#: the documents whose commands and Python blocks are run: the README, then docs/*.md by name
-DOCS = [README, *sorted((REPO / "docs").glob("*.md"))]
+#: every document: the README, then docs/*.md by name
+ALL_DOCS = [README, *sorted((REPO / "docs").glob("*.md"))]
+#: documents run by a test of their own, as written there (in their own folder, with their own
+#: stand-ins: review.md runs after a demo and two reviewers at the page), so not again here
+OWN_RUNNER = {"docs/planner.md": "tests/planner/test_docs.py", "docs/review.md": "tests/docs/test_review_doc.py"}
+#: the documents whose commands and Python blocks this file runs
+DOCS = [d for d in ALL_DOCS if str(d.relative_to(REPO)) not in OWN_RUNNER]
 DOC_IDS = [str(d.relative_to(REPO)) for d in DOCS]
+ALL_IDS = [str(d.relative_to(REPO)) for d in ALL_DOCS]
 
 #: command lines no test runs here, by how they start, and why (each is still checked below: the
 #: markers a pytest line selects exist, a bench line names a bench module, a served folder exists)
@@ -40,10 +46,10 @@ NOT_RUN = {
     "python -m bench.": "a benchmark: .ci/run runs the README's ci:bench block (quick forms; the full and GPU "
                         "forms take minutes to hours or need a GPU)",
     "vllm serve": "needs a GPU and vLLM's wheels, which these machines lack; the requests realad sends it are "
-                  "checked against tests/serving.py's vLLM double",
+                  "checked against tests/fixtures/serving.py's vLLM double",
     "ray start": "starts a node of a Ray cluster; the cluster lines run here on the local Ray realad starts",
     "transformers serve": "the session's demo_server fixture starts this command, on a free port "
-                          "(tests/serving.py, TransformersServe), for every served line",
+                          "(tests/fixtures/serving.py, TransformersServe), for every served line",
 }
 
 
@@ -95,7 +101,12 @@ def _registered_markers() -> set[str]:
     return {m.split(":")[0].strip() for m in ini["markers"]}
 
 
-@pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
+def test_documents_with_a_runner_of_their_own_have_it():
+    for doc, runner in OWN_RUNNER.items():
+        assert (REPO / runner).is_file() and doc in (REPO / runner).read_text(), (doc, runner)
+
+
+@pytest.mark.parametrize("doc", ALL_DOCS, ids=ALL_IDS)
 def test_every_command_line_is_run_or_says_why_not(doc):
     """A command that is not `realad` is in NOT_RUN, and what can be checked of it without running it is."""
     markers = _registered_markers()
@@ -103,7 +114,7 @@ def test_every_command_line_is_run_or_says_why_not(doc):
         if line.startswith("realad "):
             continue
         why = [reason for start, reason in NOT_RUN.items() if line.startswith(start)]
-        assert why, f"{doc.name}: no test runs `{line}`: run it in tests/test_readme.py or add it to NOT_RUN with why"
+        assert why, f"{doc.name}: no test runs `{line}`: run it in tests/docs/test_documents.py or add it to NOT_RUN with why"
         argv = shlex.split(line)
         if line.startswith("python -m pytest") and "-m" in argv[3:]:
             expr = argv[argv.index("-m", 3) + 1]
@@ -121,7 +132,7 @@ def _anchor(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
 
 
-@pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
+@pytest.mark.parametrize("doc", ALL_DOCS, ids=ALL_IDS)
 def test_links_and_paths_lead_somewhere(doc):
     """Every relative link names a file (and a heading) that exists; every repo path in backticks exists."""
     text = doc_text(doc)
@@ -160,7 +171,7 @@ def readme_servers(demo_server, demo_nuscenes):
     """The other servers the serving lines name, live on 127.0.0.1: the session's real
     `transformers serve` of the demo model behind key-checking proxies (the several-servers line
     with --api-key-env), and for constrained mode, which transformers serve cannot do, the vLLM
-    test double of tests/serving.py (it answers 422 to a field vLLM would not take)."""
+    test double of tests/fixtures/serving.py (it answers 422 to a field vLLM would not take)."""
     from serving import FaultProxy, RecordingServer
 
     node1 = FaultProxy(demo_server.url, api_key=README_API_KEY).start()
@@ -174,13 +185,12 @@ def readme_servers(demo_server, demo_nuscenes):
 
 
 @pytest.fixture(scope="module")
-def user_files(tmp_path_factory):
+def user_files(tmp_path_factory, tiny_vlm):
     """Stand-ins for the datasets and models at the places the documents name."""
     from standins import write_minicpm_v25_standin
     from tiny_encoder import build_tiny_encoder
 
     from annotate.demo.nuscenes_layout import write_nuscenes_layout
-    from annotate.demo.tiny import build_tiny_vlm
 
     base = tmp_path_factory.mktemp("world")
     scenes = [[Image.new("RGB", (64, 36), (20 * j + 60 * s, 120, 80)) for j in range(3)] for s in range(2)]
@@ -194,8 +204,8 @@ def user_files(tmp_path_factory):
         "/data/nuscenes": str(base / "nuscenes"),
         "/data/Bench2Drive-base": str(base / "b2d"),
         "/data/images": str(base / "images"),
-        "/models/Qwen2.5-VL-7B-Instruct": str(build_tiny_vlm(base / "m" / "qwen25", arch="qwen2_5_vl")),
-        "/models/Qwen2-VL-2B-Instruct": str(build_tiny_vlm(base / "m" / "qwen2", arch="qwen2_vl")),
+        "/models/Qwen2.5-VL-7B-Instruct": tiny_vlm("qwen2_5_vl", seed=0),
+        "/models/Qwen2-VL-2B-Instruct": tiny_vlm("qwen2_vl", seed=0),
         "/models/MiniCPM-Llama3-V-2_5": str(write_minicpm_v25_standin(base / "m" / "minicpm")),
         # a second text encoder of another size than the default (for `realad embed`)
         "/models/all-mpnet-base-v2": str(build_tiny_encoder(base / "m" / "all-mpnet-base-v2")),
@@ -208,7 +218,7 @@ def user_files(tmp_path_factory):
 def world(user_files, demo_server, readme_servers):
     """The user's machine: datasets and models (user_files), and servers at the addresses the
     documents name (a served model: the session's real `transformers serve` of the demo model,
-    tests/serving_fixtures.py)."""
+    tests/fixtures/serving_fixtures.py)."""
     return {
         **user_files,
         "http://127.0.0.1:8000/v1": demo_server.url,
@@ -283,7 +293,7 @@ def test_every_annotate_line_runs_and_reaches_its_servers(annotated, readme_serv
 def test_every_other_realad_command_runs(doc, world, annotated):
     store, key, cwd = annotated
     cmds = [c for c in commands(doc_text(doc)) if not c.startswith(("realad annotate", "realad demo"))]
-    # `realad demo` runs in CI (ci:demo) and in tests/test_demo.py
+    # `realad demo` runs in CI (ci:demo) and in tests/annotate/test_demo.py
     for cmd in cmds:
         argv = _substitute(cmd, world, store, key)
         r = _run(argv, cwd)
