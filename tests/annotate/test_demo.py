@@ -9,6 +9,7 @@ import json
 import random
 
 import pytest
+from lanes import lane
 
 import schemas
 from annotate import parse
@@ -21,6 +22,7 @@ THRESHOLD = 0.9
 
 
 @pytest.fixture(scope="module")
+@lane("slow")  # the demo VLM, which its users run over the demo frames
 def backend():
     assert (DEMO_MODEL_DIR / "config.json").is_file(), f"demo model missing in {DEMO_MODEL_DIR}; run python -m annotate.demo.train"
     return get_backend("hf", "demo", batch_size=8)

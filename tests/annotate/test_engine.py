@@ -256,6 +256,7 @@ def minicpm_standin(tmp_path_factory):
     return str(write_minicpm_v25_standin(tmp_path_factory.mktemp("standin") / "minicpm", seed=1))
 
 
+@pytest.mark.slow  # a whole run through the remote-code stand-in, every frame regenerated
 def test_regenerate_until_valid_with_remote_code_standin(tmp_path, minicpm_standin, encoder):
     """The stand-in (MiniCPM-V 2.5's chat API, loaded through trust_remote_code) answers some frames
     off-template when greedy; seeded resampling must find the valid answers and keep the rest."""

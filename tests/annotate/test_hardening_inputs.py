@@ -50,6 +50,7 @@ def _hostile_folder(root: Path) -> Path:
     return root
 
 
+@pytest.mark.slow  # a whole `realad annotate` run in a subprocess (torch, the encoder) of the demo model
 @pytest.mark.parametrize("source", ["folder", "manifest"])
 def test_bombs_and_a_fifo_among_good_frames_get_error_rows_and_the_run_finishes(tmp_path, source):
     root = _hostile_folder(tmp_path / "frames")

@@ -279,6 +279,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.ray  # Ray tries the address it is given until it gives up
 def test_a_bad_ray_address_exits_2_in_one_line(demo_nuscenes, tmp_path):
     root, _ = demo_nuscenes
     port = _free_port()

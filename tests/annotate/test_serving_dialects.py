@@ -18,6 +18,8 @@ import prompts
 import schemas
 from annotate.engine import derive_seed
 
+pytestmark = pytest.mark.slow  # every test runs `realad annotate` in a subprocess (torch, the encoder)
+
 CANONICAL = sorted(schemas.format_command(c) for c in schemas.ALL_COMBINATIONS)
 COMMAND_PROMPT = prompts.load_prompt("paper_command")
 CONSTRAINT_FIELDS = {"structured_outputs", "guided_choice", "regex", "json_schema", "ebnf", "guided_regex",

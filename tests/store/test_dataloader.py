@@ -76,7 +76,7 @@ def test_default_collate_stacks(store_path):
     assert batch["key"] == KEYS[:6] and len(batch["strategy_text"]) == 6
 
 
-@pytest.mark.parametrize("context", ["fork", "spawn"])
+@pytest.mark.parametrize("context", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])  # spawn: fresh interpreters import torch
 def test_dataloader_workers(store_path, context):
     # The parent holds a live DuckDB connection on the same store when the workers start: a dataset
     # that carried one across fork would hang (DuckDB connections are not fork-safe); the loader's timeout turns a hang into a failure.
@@ -185,6 +185,7 @@ def sample_idx_of(item):
     return item["sample_idx"]
 
 
+@pytest.mark.slow  # DataLoader workers in spawned interpreters (each imports torch)
 def test_with_annotations_vad(store_path):
     base = VADLikeDataset(KEYS[:10])
     ds = WithAnnotations(base, store_path, "nuscenes")

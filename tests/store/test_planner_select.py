@@ -165,7 +165,7 @@ def test_annotation_set_predicate_picks_exactly_one(two_sets):
         AnnotationDataset(two_sets, KEYS, annotation_set="backend = 'hf'")
 
 
-@pytest.mark.parametrize("context", ["fork", "spawn"])
+@pytest.mark.parametrize("context", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])  # spawn: fresh interpreters import torch
 def test_with_annotations_where_under_workers(store_path, context):
     """The issue's example: first-try frames served, the rest masked, under num_workers=2."""
     ds = WithAnnotations(VADLike(KEYS), store_path, key_fn="nuscenes", where=FIRST_TRY, missing="mask")

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from store_rows import make_rows, set_fields
 from tiny_encoder import load_sentence_transformer, phrase
 from typer.testing import CliRunner
@@ -76,6 +77,7 @@ def test_default_encoder_gives_the_source_vectors(tmp_path):
         assert b["annotation_set"] == new_set_identity(a, a["annotation_set"], DEFAULT_ENCODER_ID)["annotation_set"]
 
 
+@pytest.mark.slow  # re-embeds two sets with a real (tiny) encoder, then checks every vector against it
 def test_second_encoder_of_another_size(tmp_path, tiny_encoder_dir, tiny_encoder_st):
     keys = [f"tok-{i}" for i in range(40)]
     dim = 12  # the source's encoder (a stand-in id): what matters is that the new store is another size

@@ -46,6 +46,7 @@ def _writer(root: Path, run_id: str, shards: int, rows: int) -> subprocess.Popen
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow  # two writer processes and a thread deleting the lock, for seconds
 def test_deleting_the_lock_file_during_two_parallel_writers_loses_no_shard(tmp_path):
     shards, rows = 80, 2
     stop = threading.Event()

@@ -269,6 +269,7 @@ _CHILD_READER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a reader process polls while a writer process writes, for seconds
 def test_reader_process_always_sees_whole_shards_while_a_writer_writes(tmp_path):
     rows, shards = 300, 40
     # the reader polls before the writer starts, and the writer paces its shards, so the reader
