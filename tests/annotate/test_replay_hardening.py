@@ -3,7 +3,7 @@
 A run record travels with its store, so a replay reads a file it did not write: its prompt paths
 must not pick files of this machine to send to the server the record names (item 8), the record
 itself must be a regular file of bounded size (item 11), and every field must have its type before
-anything loads (item 15). Servers are the tests' own (tests/annotate/hostile_server.py); nothing
+anything loads (item 15). Servers are the tests' own (tests/fixtures/hostile_server.py); nothing
 here needs a model.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """``--backend openai`` against hostile or careless servers and inputs (issue 18, round 2).
 
-The servers here are the test's own small HTTP servers on 127.0.0.1 (tests/annotate/hostile_server.py):
+The servers here are the test's own small HTTP servers on 127.0.0.1 (tests/fixtures/hostile_server.py):
 they drip their headers or bodies, never end a chunked body, echo the ``Authorization`` header in
 an error, answer a ``content`` of any JSON type or a model list of any shape. No model is needed;
 the end-to-end runs against a real ``transformers serve`` are in tests/test_serving_e2e.py.

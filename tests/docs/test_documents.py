@@ -32,7 +32,8 @@ README = REPO / "README.md"
 ALL_DOCS = [README, *sorted((REPO / "docs").glob("*.md"))]
 #: documents run by a test of their own, as written there (in their own folder, with their own
 #: stand-ins: review.md runs after a demo and two reviewers at the page), so not again here
-OWN_RUNNER = {"docs/planner.md": "tests/planner/test_docs.py", "docs/review.md": "tests/docs/test_review_doc.py"}
+OWN_RUNNER = {"docs/planner.md": ("tests/planner/test_docs.py", "tests/docs/test_planner_doc.py"),
+              "docs/review.md": ("tests/docs/test_review_doc.py",)}
 #: the documents whose commands and Python blocks this file runs
 DOCS = [d for d in ALL_DOCS if str(d.relative_to(REPO)) not in OWN_RUNNER]
 DOC_IDS = [str(d.relative_to(REPO)) for d in DOCS]
@@ -102,8 +103,9 @@ def _registered_markers() -> set[str]:
 
 
 def test_documents_with_a_runner_of_their_own_have_it():
-    for doc, runner in OWN_RUNNER.items():
-        assert (REPO / runner).is_file() and doc in (REPO / runner).read_text(), (doc, runner)
+    for doc, runners in OWN_RUNNER.items():
+        for runner in runners:
+            assert (REPO / runner).is_file() and doc in (REPO / runner).read_text(), (doc, runner)
 
 
 @pytest.mark.parametrize("doc", ALL_DOCS, ids=ALL_IDS)

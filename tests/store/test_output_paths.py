@@ -9,7 +9,6 @@ import threading
 import pytest
 from cli_checks import files_of, one_error_line
 from store_rows import make_table, write_small_store
-from tiny_encoder import tiny_encoder_dir  # noqa: F401 (a fixture)
 from typer.testing import CliRunner
 
 from annotate.cli import app
