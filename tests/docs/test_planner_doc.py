@@ -23,6 +23,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from lanes import lane
 from store_rows import ENCODER, make_table
 from torch.utils.data import default_collate
 
@@ -60,6 +61,7 @@ def test_every_block_is_run_here():
 
 
 @pytest.fixture(scope="module")
+@lane("slow")  # runs the page's `realad demo` (a whole annotate run of the demo VLM) in a subprocess
 def workdir(tmp_path_factory):
     """The page's command, run as written, in a fresh folder; plus a small Bench2Drive-keyed store."""
     work = tmp_path_factory.mktemp("planner-doc")

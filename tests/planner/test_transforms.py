@@ -255,7 +255,7 @@ def _check_batches(batches: list) -> None:
     assert {int(p) for b in batches for p in b["pid"]} - {os.getpid()}, "items came from worker processes"
 
 
-@pytest.mark.parametrize("context", ["fork", "spawn"])
+@pytest.mark.parametrize("context", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])  # spawn: fresh interpreters import torch
 def test_dataloader_workers(store_path, context):
     """In DataLoader workers: each worker opens the store itself (the timeout turns a hang, the sign of a
     DuckDB connection carried across fork, into a failure)."""
