@@ -13,7 +13,7 @@ tiny Qwen2-VL. The text encoder is the tiny real one (tests/fixtures/tiny_encode
 from __future__ import annotations
 
 import json
-import time
+import threading
 from pathlib import Path
 
 import pytest
@@ -66,19 +66,24 @@ def _key_of(body) -> str:
 
 
 def test_a_slow_request_delays_only_its_own_frame(tmp_path, encoder):
+    # the proxy holds the first request until the test has every other frame back: a scheduler that
+    # made the others wait for it would never get there, and the hold would run out its 60 s instead
     root = _folder(tmp_path / "imgs", 12)
-    with RecordingServer("vllm") as srv, FaultProxy(srv.url, schedule={1: "delay"}, delay_s=3.0) as proxy:
-        ctx = _context(_served_cfg(root, tmp_path / "st", proxy.url, concurrency=2, request_timeout=30), encoder)
+    release = threading.Event()
+    with RecordingServer("vllm") as srv, \
+            FaultProxy(srv.url, schedule={1: "delay"}, delay_s=60.0, release=release) as proxy:
+        ctx = _context(_served_cfg(root, tmp_path / "st", proxy.url, concurrency=2, request_timeout=120), encoder)
         frames = list(open_source("folder", str(root)).frames())
-        t0 = time.monotonic()
-        done = [(row["key"], time.monotonic() - t0) for row in annotate_frames(frames, ctx)]
+        keys = []
+        for row in annotate_frames(frames, ctx):
+            keys.append(row["key"])
+            if len(keys) == len(frames) - 1:
+                release.set()  # the 11 others went through while the first was held
         ctx.backend.close()
-    keys = [k for k, _ in done]
     assert sorted(keys) == [f.key for f in frames]  # every frame once
     assert proxy.faults["delay"] == 1 and proxy.received == 24  # the slow request was waited for, not retried
-    assert keys[-1] == frames[0].key  # its frame finished last...
-    assert all(t < 2.5 for _, t in done[:-1]), done  # ...while the 11 others went through meanwhile
-    assert done[-1][1] >= 3.0
+    assert proxy.released == 1, "the held request ran out its 60 s: the other frames waited for it"
+    assert keys[-1] == frames[0].key  # its frame finished last
 
 
 def test_a_regeneration_is_sent_as_soon_as_its_answer_is_judged(tmp_path, encoder):

@@ -214,12 +214,23 @@ def test_pending_keeps_order_and_reads_only_that_set(tmp_path):
 
 
 _CHILD_WRITER = textwrap.dedent("""
-    import sys, time, pyarrow as pa
+    import os, sys, time, pyarrow as pa
     sys.path.insert(0, {tests!r})
     from store import StoreWriter
     from store_rows import ENCODER, make_table
     root, run_id, shards, rows, dim = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
     pace = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0  # seconds between shards
+    # a file where a reader writes the rows it has seen: before its next shard the writer waits
+    # (30 s at most) until the reader has seen this one, so the reader sees every stage however loaded
+    seen_file = sys.argv[7] if len(sys.argv) > 7 else ""
+
+    def seen():
+        try:
+            with open(seen_file) as f:
+                return int(f.read() or 0)
+        except (OSError, ValueError):
+            return 0
+
     base = make_table([f"seed{{i}}" for i in range(rows)], dim)
     w = StoreWriter(root, embedding_dim=dim, encoder_id=ENCODER, run_id=run_id, rows_per_row_group=4096)
     for s in range(shards):
@@ -228,12 +239,15 @@ _CHILD_WRITER = textwrap.dedent("""
         w.write(base.set_column(0, "key", keys))
         print("wrote", s, flush=True)
         time.sleep(pace)
+        until = time.time() + 30
+        while seen_file and seen() < (s + 1) * rows and time.time() < until:
+            time.sleep(0.005)
 """).format(tests=str(TESTS))
 
 
-def _spawn_writer(root, run_id, shards, rows, dim=DIM, pace=0.0, **kw) -> subprocess.Popen:
+def _spawn_writer(root, run_id, shards, rows, dim=DIM, pace=0.0, seen_file="", **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", _CHILD_WRITER, str(root), run_id, str(shards), str(rows), str(dim),
-                             str(pace)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+                             str(pace), str(seen_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
 def test_two_writer_processes_lose_no_manifest_entries(tmp_path):
@@ -248,9 +262,10 @@ def test_two_writer_processes_lose_no_manifest_entries(tmp_path):
 
 
 _CHILD_READER = textwrap.dedent("""
-    import sys, time
+    import os, sys, time
     from store import open_store, StoreError
     root, rows, final, until = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), time.time() + 90
+    seen_file = sys.argv[4]
     print("polling", flush=True)
     seen = [0]
     while seen[-1] < final and time.time() < until:
@@ -265,6 +280,9 @@ _CHILD_READER = textwrap.dedent("""
         assert n == listed and n % rows == 0, (n, listed)
         seen.append(n)
         st.close()
+        with open(seen_file + ".tmp", "w") as f:  # tell the writer (whole, never half a number)
+            f.write(str(n))
+        os.replace(seen_file + ".tmp", seen_file)
     print(len(seen) - 1, len(set(seen)) - 1, seen[-1])
 """)
 
@@ -272,25 +290,35 @@ _CHILD_READER = textwrap.dedent("""
 @pytest.mark.slow  # a reader process polls while a writer process writes, for seconds
 def test_reader_process_always_sees_whole_shards_while_a_writer_writes(tmp_path):
     rows, shards = 300, 40
-    # the reader polls before the writer starts, and the writer paces its shards, so the reader
-    # sees the store grow however fast or loaded the machine is (no race on who starts first)
-    reader_proc = subprocess.Popen([sys.executable, "-c", _CHILD_READER, str(tmp_path), str(rows), str(rows * shards)],
-                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the reader polls before the writer starts, and the writer waits before each next shard until
+    # the reader has seen the last one, so the reader sees every stage of the store however fast or
+    # loaded the machine is, while it keeps polling through the writes
+    store_root, seen_file = tmp_path / "store", tmp_path / "seen"
+    store_root.mkdir()
+    reader_proc = subprocess.Popen([sys.executable, "-c", _CHILD_READER, str(store_root), str(rows), str(rows * shards),
+                                    str(seen_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert reader_proc.stdout.readline().strip() == "polling"
-    writer_proc = _spawn_writer(tmp_path, "live", shards, rows, pace=0.02)
+    writer_proc = _spawn_writer(store_root, "live", shards, rows, seen_file=seen_file)
+    out, err = reader_proc.communicate(timeout=120)  # the reader first: if it fails, its error is what to see
+    assert reader_proc.returncode == 0, err
     _, err = writer_proc.communicate(timeout=120)
     assert writer_proc.returncode == 0, err
-    out, err = reader_proc.communicate(timeout=120)
-    assert reader_proc.returncode == 0, err
     polls, distinct, last = map(int, out.split())
-    assert polls > 5 and distinct > 2, out  # it really watched the store grow
+    assert distinct == shards and polls >= shards, out  # it really watched the store grow, shard by shard
     assert last == rows * shards
 
 
 def test_writer_killed_mid_shard_leaves_a_readable_store(tmp_path, sigkill):
     rng = random.Random(1234)
     rows, dim = 12000, 256  # ~12 MB shards: a write lasts long enough to be killed inside it
-    for attempt in range(4):
+    def mid_write() -> list[str]:
+        return [n for n in os.listdir(tmp_path / "shards") if n.startswith(".tmp-")]
+
+    # four kills at random moments, and more (12 at most) until one has landed inside a write:
+    # on a loaded machine a kill can miss its window, which says nothing of the store
+    for attempt in range(12):
+        if attempt >= 4 and mid_write():
+            break
         proc = _spawn_writer(tmp_path, "victim", 50, rows, dim=dim)
         for _ in range(rng.randint(1, 3)):  # let it commit a shard or two, then kill it mid-write
             line = proc.stdout.readline()
@@ -306,8 +334,7 @@ def test_writer_killed_mid_shard_leaves_a_readable_store(tmp_path, sigkill):
         assert n == sum(s.rows for s in st.shards) and n % rows == 0
         for s in st.shards:  # every listed shard is whole: its footer reads and matches the manifest
             assert pq.ParquetFile(s.path).metadata.num_rows == rows
-    temps = [n for n in os.listdir(tmp_path / "shards") if n.startswith(".tmp-")]
-    assert temps, "no kill landed mid-write: the test did not test what it claims"
+    assert mid_write(), "no kill in 12 landed mid-write: the test did not test what it claims"
     chunks = [s["chunk"] for s in read_manifest(tmp_path).shards]
     assert chunks == sorted(chunks) and len(set(chunks)) == len(chunks)  # reruns never reused a chunk
     # the lock died with the writer: a new writer commits at once
