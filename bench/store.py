@@ -125,6 +125,8 @@ def synthetic_table(start: int, n: int, dim: int, seed: int = 0) -> pa.Table:
         "command_raw": pa.ListArray.from_arrays(step, commands),
         "strategy_seeds": pa.ListArray.from_arrays(step, pa.nulls(n, pa.int64())),
         "command_seeds": pa.ListArray.from_arrays(step, pa.nulls(n, pa.int64())),
+        "strategy_finish": pa.ListArray.from_arrays(step, pa.nulls(n, pa.string())),
+        "command_finish": pa.ListArray.from_arrays(step, pa.nulls(n, pa.string())), "image_policy": ["frame"],
         "error": none, "run_id": ["bench"], "created_at": pa.array(np.full(n, 1_760_000_000_000_000 + start), pa.timestamp("us", tz="UTC")),
     }
     for cat in CATEGORIES:

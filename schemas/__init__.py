@@ -6,6 +6,7 @@
 from schemas.annotation import (
     COLUMN_NAMES,
     COLUMNS,
+    IMAGE_POLICIES,
     META_EMBEDDING_DIM,
     META_ENCODER_ID,
     META_SCHEMA_VERSION,

@@ -23,8 +23,11 @@ import pyarrow as pa
 from schemas.commands import CATEGORIES, ONEHOT_SIZE, OPTIONS, PROB_SIZE
 from schemas.errors import SchemaError
 
-#: Bump when a column is added, removed or changes meaning. Readers refuse newer versions.
-SCHEMA_VERSION = 1
+#: Bump when a column is added, removed or changes meaning. Readers refuse newer versions; a store of
+#: an older one is refused with the command that rewrites it (``realad store upgrade``, store.upgrade).
+#: History: 1, the first layout; 2 adds ``image_policy`` (part of the set identity: the blind baseline)
+#: and ``strategy_finish`` / ``command_finish`` (why each attempt's generation ended).
+SCHEMA_VERSION = 2
 
 META_SCHEMA_VERSION = b"realad.schema_version"
 META_EMBEDDING_DIM = b"realad.embedding_dim"
@@ -64,6 +67,8 @@ COLUMNS: tuple[Column, ...] = (
     Column("command_prompt_id", _t(_DICT), False, "Id of the command prompt (e.g. `paper_command`)."),
     Column("command_prompt_sha256", _t(_DICT), False, "sha256 of the exact command prompt text."),
     Column("encoder_id", _t(_DICT), False, "Text encoder that embedded the strategy (e.g. `sentence-transformers/all-MiniLM-L6-v2`)."),
+    Column("image_policy", _t(_SMALL_DICT), False,
+           "What image the VLM was sent: `frame` (the frame) or `blank` (a mid-grey image of the frame's size: the blind baseline, `realad annotate --image-policy blank`). Since schema 2; `frame` in upgraded stores."),
     # strategy
     Column("strategy_text", _t(pa.string()), True, "Cleaned strategy text of the accepted (or last) answer; null when no answer was produced."),
     Column("strategy_valid", _t(pa.bool_()), False, "Whether the strategy answer passed `annotate.parse.parse_strategy`."),
@@ -86,6 +91,9 @@ COLUMNS: tuple[Column, ...] = (
     Column("command_raw", _t(pa.list_(pa.string())), False, "Every raw command answer, one per attempt, in order."),
     Column("strategy_seeds", _t(pa.list_(pa.int64())), False, "Seed of each strategy attempt; null entry = greedy decoding."),
     Column("command_seeds", _t(pa.list_(pa.int64())), False, "Seed of each command attempt; null entry = greedy decoding."),
+    Column("strategy_finish", _t(pa.list_(pa.string())), False,
+           "Why each strategy attempt's generation ended: `stop` (end of answer), `length` (cut by `max_new_tokens`), or null where the backend does not say. Since schema 2; nulls in upgraded stores."),
+    Column("command_finish", _t(pa.list_(pa.string())), False, "Why each command attempt's generation ended, as `strategy_finish`."),
     # bookkeeping
     Column("error", _t(pa.string()), True, "Data or runtime error for the frame (unreadable image, missing file, backend failure); null when none."),
     Column("run_id", _t(_DICT), False, "Id of the `realad annotate` run that wrote the row."),
@@ -119,33 +127,42 @@ def schema_embedding_dim(schema: pa.Schema) -> int:
 #: The columns that identify an annotation set (the store's manifest keeps them per set id).
 SET_COLUMNS: tuple[str, ...] = (
     "model_id", "backend", "command_mode", "strategy_prompt_id", "strategy_prompt_sha256",
-    "command_prompt_id", "command_prompt_sha256", "encoder_id",
+    "command_prompt_id", "command_prompt_sha256", "encoder_id", "image_policy",
 )
+#: ``image_policy`` values: the frame itself, or a mid-grey image of its size (the blind baseline).
+IMAGE_POLICIES: tuple[str, ...] = ("frame", "blank")
 
 
 def annotation_set_id(*, model_key: str, backend: str, strategy_prompt_sha256: str, command_prompt_sha256: str,
-                      command_mode: str, encoder_id: str) -> str:
+                      command_mode: str, encoder_id: str, image_policy: str = "frame") -> str:
     """Stable id of an annotation set; rows of one set are interchangeable answers for a key.
 
     ``model_key`` is the model's location-free identity (``annotate.identity.model_identity``), not
     the path as typed, so ``/models/x`` and ``/models/x/`` (or the same model mounted elsewhere)
-    are one set and resume works across machines.
+    are one set and resume works across machines. ``image_policy`` enters the hash only when it is
+    not ``frame``, so every set written before the policy existed keeps its id.
     """
-    blob = json.dumps([model_key, backend, strategy_prompt_sha256, command_prompt_sha256, command_mode, encoder_id])
+    parts = [model_key, backend, strategy_prompt_sha256, command_prompt_sha256, command_mode, encoder_id]
+    if image_policy != "frame":
+        parts.append(image_policy)
+    blob = json.dumps(parts)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def set_identity(*, model_id: str, model_key: str, backend: str, command_mode: str, strategy_prompt_id: str,
                  strategy_prompt_sha256: str, command_prompt_id: str, command_prompt_sha256: str,
-                 encoder_id: str) -> dict[str, str]:
+                 encoder_id: str, image_policy: str = "frame") -> dict[str, str]:
     """The :data:`SET_COLUMNS` of a row plus its ``annotation_set`` id: what every writer puts in each row."""
+    if image_policy not in IMAGE_POLICIES:
+        raise ValueError(f"image_policy must be one of {', '.join(IMAGE_POLICIES)}, got {image_policy!r}")
     fields = dict(model_id=model_id, backend=backend, command_mode=command_mode,
                   strategy_prompt_id=strategy_prompt_id, strategy_prompt_sha256=strategy_prompt_sha256,
                   command_prompt_id=command_prompt_id, command_prompt_sha256=command_prompt_sha256,
-                  encoder_id=encoder_id)
+                  encoder_id=encoder_id, image_policy=image_policy)
     fields["annotation_set"] = annotation_set_id(
         model_key=model_key, backend=backend, strategy_prompt_sha256=strategy_prompt_sha256,
-        command_prompt_sha256=command_prompt_sha256, command_mode=command_mode, encoder_id=encoder_id)
+        command_prompt_sha256=command_prompt_sha256, command_mode=command_mode, encoder_id=encoder_id,
+        image_policy=image_policy)
     return fields
 
 
@@ -155,6 +172,7 @@ _DEFAULTS: dict[str, Any] = {
     "command_error": None, "command_onehot": None, "command_probs": None, "error": None,
     "strategy_attempts": 0, "command_attempts": 0,
     "strategy_raw": [], "command_raw": [], "strategy_seeds": [], "command_seeds": [],
+    "strategy_finish": [], "command_finish": [], "image_policy": "frame",
     "strategy_valid": False, "command_valid": False,
 }
 

@@ -80,7 +80,7 @@ FEATURES_MANIFEST_VERSION = 1
 OLD_FEATURES_FORMAT = "realad.features/1"
 #: Version of the manifest's own layout (independent of the row schema version).
 MANIFEST_VERSION = 1
-#: What rewrites a store of an older schema version (shipped with the first schema break).
+#: What rewrites a store of an older schema version (:func:`store.upgrade.upgrade`).
 UPGRADE_COMMAND = "realad store upgrade STORE"
 
 
@@ -120,8 +120,9 @@ class Manifest:
         }
 
     @classmethod
-    def from_json(cls, data: Any, where: str) -> Manifest:
-        """Parse and check a manifest document; ``where`` names the file in errors."""
+    def from_json(cls, data: Any, where: str, *, allow_older: bool = False) -> Manifest:
+        """Parse and check a manifest document; ``where`` names the file in errors. ``allow_older``
+        lets an older schema version through (only :mod:`store.upgrade` reads those)."""
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise StoreError(f"{where}: not a realad store manifest (no \"format\": \"{FORMAT}\")")
         try:
@@ -139,7 +140,7 @@ class Manifest:
                 f"{where}: written by a newer version (manifest_version {mver}, schema_version {sver}); "
                 f"this reader supports manifest_version <= {MANIFEST_VERSION}, schema_version <= {SCHEMA_VERSION}. "
                 "Upgrade realad-annotate to read it.")
-        if sver < SCHEMA_VERSION:
+        if sver < SCHEMA_VERSION and not allow_older:
             raise StoreMismatchError(
                 f"{where}: written with schema_version {sver}, older than this version's {SCHEMA_VERSION}; "
                 f"rewrite it with `{UPGRADE_COMMAND.replace('STORE', str(Path(where).parent))}`")
@@ -255,10 +256,11 @@ def manifest_path(root: str | os.PathLike) -> Path:
     return Path(root) / MANIFEST_NAME
 
 
-def read_manifest(root: str | os.PathLike) -> Manifest | None:
+def read_manifest(root: str | os.PathLike, *, allow_older: bool = False) -> Manifest | None:
     """The store's manifest, or None when the store has none yet (folder missing or never written).
 
-    Raises :class:`StoreError` naming the file when it is unreadable, not JSON, or malformed.
+    Raises :class:`StoreError` naming the file when it is unreadable, not JSON, or malformed, and
+    :class:`StoreMismatchError` for another schema version (an older one only unless ``allow_older``).
     """
     path = manifest_path(root)
     if os.path.exists(root) and not os.path.isdir(root):
@@ -273,7 +275,7 @@ def read_manifest(root: str | os.PathLike) -> Manifest | None:
         data = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise StoreError(f"{path}: corrupt manifest (not valid JSON: {exc})") from exc
-    return Manifest.from_json(data, str(path))
+    return Manifest.from_json(data, str(path), allow_older=allow_older)
 
 
 def write_manifest(root: str | os.PathLike, manifest: Manifest) -> None:

@@ -23,6 +23,7 @@ from schemas import (
     META_ENCODER_ID,
     META_SCHEMA_VERSION,
     SCHEMA_VERSION,
+    SET_COLUMNS,
     annotation_schema,
     rows_to_table,
     schema_embedding_dim,
@@ -33,11 +34,8 @@ from store.manifest import SHARD_DIR, Manifest, locked, read_manifest, utc_now, 
 from store.sidecar import COLUMN as SIDECAR_COLUMN
 from store.sidecar import sidecar_file, write_sidecar
 
-#: Columns that identify an annotation set; the manifest keeps them per set id.
-SET_INFO_COLUMNS: tuple[str, ...] = (
-    "model_id", "backend", "command_mode", "strategy_prompt_id", "strategy_prompt_sha256",
-    "command_prompt_id", "command_prompt_sha256", "encoder_id",
-)
+#: Columns that identify an annotation set; the manifest keeps them per set id (schemas.SET_COLUMNS).
+SET_INFO_COLUMNS: tuple[str, ...] = SET_COLUMNS
 
 _RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 

@@ -134,7 +134,7 @@ def test_foreign_or_malformed_manifest(root):
     (root / "manifest.json").write_text(json.dumps({"hello": 1}))
     with pytest.raises(StoreError, match="not a realad store manifest"):
         open_store(root)
-    edit_manifest_text = {"format": "realad-store", "manifest_version": 1, "schema_version": 1, "embedding_dim": 8,
+    edit_manifest_text = {"format": "realad-store", "manifest_version": 1, "schema_version": SCHEMA_VERSION, "embedding_dim": 8,
                           "encoder_id": ENCODER, "shards": [{"file": 3}]}
     (root / "manifest.json").write_text(json.dumps(edit_manifest_text))
     with pytest.raises(StoreError, match="shard entry 0 is malformed"):
