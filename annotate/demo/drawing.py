@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -15,6 +16,25 @@ from annotate.demo.rules import free_side
 
 #: The size of a rendered frame (nuScenes' CAM_FRONT).
 DEFAULT_SIZE = (1600, 900)
+#: Focal length of the renderer's camera, in image widths (``_Camera.fx``): the demo's nuScenes
+#: calibration says the same, so the boxes it writes project where the objects were drawn.
+FOCAL_PER_WIDTH = 0.5
+
+
+@dataclass(frozen=True)
+class DrawnObject:
+    """An object :func:`render` drew that nuScenes annotates (its category names), where the camera
+    saw it: ``right_m`` to the right of and ``ahead_m`` in front of the camera (the renderer's
+    pinhole, curve bend included), ``size`` (width, length, height) in metres, and ``visibility``,
+    the nuScenes level (1: 0-40 %, 2: 40-60 %, 3: 60-80 %, 4: 80-100 %) of the share of its drawn box
+    inside the image (occlusion by nearer objects is not modelled). Trees, signs and traffic lights
+    are drawn too; nuScenes has no category for them."""
+
+    category: str
+    right_m: float
+    ahead_m: float
+    size: tuple[float, float, float]
+    visibility: int
 
 
 class _Camera:
@@ -29,7 +49,7 @@ class _Camera:
         self.horizon = 0.42 * height
         self.z0 = 5.0  # depth at the bottom image row
         self.k = (height - self.horizon) * self.z0
-        self.fx = 0.5 * width
+        self.fx = FOCAL_PER_WIDTH * width
         self.bend = bend
 
     def y(self, z: float) -> float:
@@ -151,11 +171,25 @@ def _draw_lane_arrow(draw: ImageDraw.ImageDraw, cam: _Camera, z: float, kind: st
     draw.polygon([cam.pt(1.2 * d, zb - 0.9), cam.pt(1.2 * d, zb + 2.1), cam.pt(tipx, zb + 0.6)], fill=white)
 
 
-def render(attrs: dict, rng: random.Random, size: tuple[int, int] = DEFAULT_SIZE, noise_seed: int = 0) -> Image.Image:
-    """Draw the scene described by ``attrs`` (see :func:`sample_attributes`)."""
+def render(attrs: dict, rng: random.Random, size: tuple[int, int] = DEFAULT_SIZE, noise_seed: int = 0,
+           drawn: list[DrawnObject] | None = None) -> Image.Image:
+    """Draw the scene described by ``attrs`` (see :func:`sample_attributes`); ``drawn`` (a list)
+    receives the :class:`DrawnObject` s nuScenes would annotate, in drawing order (no random draw
+    depends on it: the image is the same either way)."""
     width, height = size
     bend = {"left": -1.0, "right": 1.0, None: 0.0}[attrs["curve"]] * rng.uniform(0.009, 0.013)
     cam = _Camera(width, height, bend)
+
+    def note(category: str, x: float, z: float, w_m: float, l_m: float, h_m: float, px_w: float, px_h: float) -> None:
+        """Record an object drawn with bottom centre at road (x, z) and a box of px_w x px_h pixels."""
+        if drawn is None:
+            return
+        cx, by = cam.x(x, z), cam.y(z)
+        box = (cx - px_w / 2, by - px_h, cx + px_w / 2, by)
+        inside = max(0.0, min(box[2], width) - max(box[0], 0)) * max(0.0, min(box[3], height) - max(box[1], 0))
+        share = inside / max(px_w * px_h, 1e-9)
+        level = 1 if share < 0.4 else 2 if share < 0.6 else 3 if share < 0.8 else 4
+        drawn.append(DrawnObject(category, x + bend * z * z, z, (w_m, l_m, h_m), level))
     img = Image.new("RGB", size)
     draw = ImageDraw.Draw(img)
     hz = cam.horizon
@@ -224,11 +258,13 @@ def render(attrs: dict, rng: random.Random, size: tuple[int, int] = DEFAULT_SIZE
         xc = left_edge + (lane + 0.5) * lane_w + rng.uniform(-0.3, 0.3)
         col = rng.choice(car_colours)
         objects.append((z, lambda d, xc=xc, z=z, col=col: _draw_car(d, cam.x(xc, z), cam.y(z), cam.scale(z), col)))
+        note("vehicle.car", xc, z, 1.9, 4.6, 1.45, 1.9 * cam.scale(z), 1.45 * cam.scale(z))
     if attrs["lead"]:
         z = rng.uniform(6.5, 9.5) if attrs["lead"] == "near" else rng.uniform(18.0, 26.0)
         col = rng.choice(car_colours)
         xc = rng.uniform(-0.25, 0.25)
         objects.append((z, lambda d, xc=xc, z=z, col=col: _draw_car(d, cam.x(xc, z), cam.y(z), cam.scale(z), col)))
+        note("vehicle.car", xc, z, 1.9, 4.6, 1.45, 1.9 * cam.scale(z), 1.45 * cam.scale(z))
     if attrs["obstacle"]:
         zc = rng.uniform(11.0, 16.0)
         side = free_side(attrs)
@@ -236,8 +272,10 @@ def render(attrs: dict, rng: random.Random, size: tuple[int, int] = DEFAULT_SIZE
             xc = -1.5 + k * 0.75
             zz = zc - 0.6 + 0.3 * k * (1 if side == "left" else -1) + 1.2
             objects.append((zz, lambda d, xc=xc, zz=zz: _draw_cone(d, cam.x(xc, zz), cam.y(zz), cam.scale(zz) * 1.2)))
+            note("movable_object.trafficcone", xc, zz, 0.72, 0.72, 1.2, 0.72 * cam.scale(zz) * 1.2, 1.2 * cam.scale(zz))
         zb = zc + 2.5
         objects.append((zb, lambda d, zb=zb, side=side: _draw_arrow_board(d, cam.x(0.0, zb), cam.y(zb), cam.scale(zb) * 1.3, side)))
+        note("movable_object.barrier", 0.0, zb, 3.9, 0.3, 2.6, 3.9 * cam.scale(zb), 2.6 * cam.scale(zb))
     if attrs["pedestrian"]:
         z_c = (z_i - 4.0) if inter else rng.uniform(10.0, 14.0)
         zebra_len = 3.0
@@ -253,6 +291,7 @@ def render(attrs: dict, rng: random.Random, size: tuple[int, int] = DEFAULT_SIZE
         shirt = rng.choice([(230, 30, 160), (250, 220, 0), (0, 200, 230), (255, 90, 0)])
         trousers = rng.choice([(30, 30, 80), (40, 40, 40), (90, 60, 30)])
         objects.append((pz, lambda d, px=px, pz=pz, shirt=shirt, trousers=trousers: _draw_pedestrian(d, cam.x(px, pz), cam.y(pz), cam.scale(pz) * 1.15, shirt, trousers)))
+        note("human.pedestrian.adult", px, pz, 1.15, 0.6, 2.4, 1.15 * cam.scale(pz), 2.1 * 1.15 * cam.scale(pz))
     # roadside items: trees, curve warning sign, route sign, traffic light
     for _ in range(rng.randint(2, 5)):
         zt = rng.uniform(12.0, 60.0)

@@ -5,7 +5,8 @@ the result with the official devkit. All 13 tables the devkit's ``NuScenes(...)`
 kept consistent: prev/next chains, 2 Hz key frames, camera sweeps between them, a second camera channel,
 a LIDAR_TOP key frame per sample (calibrated as on the real car: mounted yawed -90 deg, so its x axis
 points to the car's right), ego poses moving forward along their heading (or along a motion the caller
-gives per scene), one annotated car per scene and a map mask per location.
+gives per scene), one annotated car per scene (or the objects the caller says each image shows) and a
+map mask per location.
 Tokens are 32-hex md5 digests of (seed, table, counter), so the same call writes the same dataset.
 """
 from __future__ import annotations
@@ -33,9 +34,15 @@ CAMERAS: dict[str, dict[str, Any]] = {
     "CAM_BACK": {"translation": [0.03, 0.0, 1.57], "rotation": [0.5, -0.5, -0.5, 0.5]},
 }
 CATEGORIES = [("vehicle.car", "Vehicle designed primarily for personal use, e.g. sedans, hatch-backs."),
-              ("human.pedestrian.adult", "Adult subcategory.")]
+              ("human.pedestrian.adult", "Adult subcategory."),
+              ("movable_object.trafficcone", "All types of traffic cone."),
+              ("movable_object.barrier", "Temporary road barrier placed in the scene in order to redirect traffic.")]
 ATTRIBUTES = [("vehicle.moving", "Vehicle is moving."), ("vehicle.parked", "Vehicle is stationary, no driver."),
-              ("pedestrian.moving", "The human is moving.")]
+              ("pedestrian.moving", "The human is moving."), ("pedestrian.standing", "The human is standing.")]
+#: What an object an image shows takes as attribute (categories without one take none).
+_OBJECT_ATTRIBUTE = {"vehicle.car": "vehicle.moving", "human.pedestrian.adult": "pedestrian.standing"}
+#: Default CAM_FRONT focal length in image widths (the nuScenes car's 1266.4 px at 1600 px).
+FOCAL_PER_WIDTH = 1266.4 / 1600
 VISIBILITIES = [("1", "v0-40", "visibility of whole object is between 0 and 40%"),
                 ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
                 ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
@@ -67,7 +74,8 @@ def write_nuscenes_layout(root: str | Path, scenes: Sequence[Sequence[ImageLike]
                           scene_names: Sequence[str] | None = None, sweeps_per_interval: int = 2,
                           extra_channels: Sequence[str] = ("CAM_BACK",),
                           motions: Sequence[Motion | None] | None = None,
-                          lead_out_samples: int = 0) -> list[str]:
+                          lead_out_samples: int = 0, objects: Sequence[Sequence[Sequence[Any]]] | None = None,
+                          focal_per_width: float = FOCAL_PER_WIDTH) -> list[str]:
     """Write ``root/<version>/*.json``, ``root/samples/``, ``root/sweeps/`` and ``root/maps/``.
 
     scenes: one list of images per scene (PIL images, saved as JPEG, or encoded JPEG/PNG bytes, written
@@ -81,6 +89,13 @@ def write_nuscenes_layout(root: str | Path, scenes: Sequence[Sequence[ImageLike]
       entry): constant speed along a slowly turning heading, drawn from ``seed``.
     lead_out_samples: samples appended to every scene after its images, recorded by LIDAR_TOP only
       (no camera), so the last image still has that many samples of recorded future ego motion.
+    objects: per scene, per image, what the image shows: objects with ``category`` (a category of
+      :data:`CATEGORIES`), ``right_m`` / ``ahead_m`` (from the CAM_FRONT camera), ``size`` (width,
+      length, height, metres) and ``visibility`` (1-4), e.g. :class:`annotate.demo.scenes.DrawnObject`;
+      each becomes an instance with one ``sample_annotation`` in the image's sample, standing on the
+      ground, aligned with the ego. Given, the default car is not written.
+    focal_per_width: the cameras' focal length in image widths (the renderer's, so boxes project
+      where the objects were drawn).
     Returns the sample tokens of the images, scene by scene in the given order, samples in time order.
     """
     if not scenes:
@@ -94,6 +109,8 @@ def write_nuscenes_layout(root: str | Path, scenes: Sequence[Sequence[ImageLike]
         raise ValueError(f"write_nuscenes_layout: unknown channel(s) {unknown}; known: {list(CAMERAS)}")
     if motions is not None and len(motions) != len(scenes):
         raise ValueError(f"write_nuscenes_layout: {len(motions)} motions for {len(scenes)} scenes")
+    if objects is not None and [len(o) for o in objects] != [len(s) for s in scenes]:
+        raise ValueError("write_nuscenes_layout: objects must give one list per image of every scene")
     if lead_out_samples < 0:
         raise ValueError(f"write_nuscenes_layout: lead_out_samples must be >= 0, got {lead_out_samples}")
 
@@ -128,7 +145,7 @@ def write_nuscenes_layout(root: str | Path, scenes: Sequence[Sequence[ImageLike]
         for channel in channels:
             calibrations[channel] = tokens("calibrated_sensor")
             width, height = encoded[0][2], encoded[0][3]
-            focal = 1266.4 * width / 1600
+            focal = focal_per_width * width
             t["calibrated_sensor"].append({
                 "token": calibrations[channel], "sensor_token": sensors[channel],
                 "translation": CAMERAS[channel]["translation"], "rotation": CAMERAS[channel]["rotation"],
@@ -185,7 +202,12 @@ def write_nuscenes_layout(root: str | Path, scenes: Sequence[Sequence[ImageLike]
         _link(lidar_chain)
         t["sample_data"].extend(lidar_chain)
 
-        _annotate_car(t, tokens, trajectory, scene_samples, start, categories, attributes)
+        if objects is None:
+            _annotate_car(t, tokens, trajectory, scene_samples, start, categories, attributes)
+        else:
+            for j, shown in enumerate(objects[scene_index]):
+                _annotate_objects(t, tokens, trajectory, scene_samples[j], start + j * KEY_FRAME_INTERVAL_US, shown,
+                                  categories, attributes)
         sample_tokens.extend(scene_samples[:len(images)])
 
     map_file = f"maps/{map_token}.png"
@@ -263,6 +285,30 @@ def _annotate_car(t: dict[str, list[dict[str, Any]]], tokens: _Tokens, trajector
     t["instance"].append({"token": instance, "category_token": categories["vehicle.car"],
                           "nbr_annotations": len(chain), "first_annotation_token": chain[0]["token"],
                           "last_annotation_token": chain[-1]["token"]})
+
+
+def _annotate_objects(t: dict[str, list[dict[str, Any]]], tokens: _Tokens, trajectory: _Trajectory, sample: str,
+                      stamp: int, shown: Sequence[Any], categories: dict[str, str], attributes: dict[str, str]) -> None:
+    """One instance and one ``sample_annotation`` per object an image shows (camera-relative position)."""
+    (x0, y0, _), yaw = trajectory.pose(stamp)
+    cam_x, cam_y, _ = CAMERAS["CAM_FRONT"]["translation"]
+    c, s = math.cos(yaw), math.sin(yaw)
+    for obj in shown:
+        category = obj.category
+        if category not in categories:
+            raise ValueError(f"write_nuscenes_layout: object category {category!r} is not one of {list(categories)}")
+        width, length, height = obj.size
+        ahead, left = cam_x + obj.ahead_m, cam_y - obj.right_m  # ego frame: x forward, y left
+        instance, ann = tokens("instance"), tokens("sample_annotation")
+        attr = _OBJECT_ATTRIBUTE.get(category)
+        t["sample_annotation"].append({
+            "token": ann, "sample_token": sample, "instance_token": instance,
+            "visibility_token": str(int(obj.visibility)), "attribute_tokens": [attributes[attr]] if attr else [],
+            "translation": [x0 + c * ahead - s * left, y0 + s * ahead + c * left, height / 2],
+            "size": [width, length, height], "rotation": _yaw_quaternion(yaw),
+            "num_lidar_pts": 20, "num_radar_pts": 0, "prev": "", "next": ""})
+        t["instance"].append({"token": instance, "category_token": categories[category], "nbr_annotations": 1,
+                              "first_annotation_token": ann, "last_annotation_token": ann})
 
 
 def _link(chain: list[dict[str, Any]]) -> None:

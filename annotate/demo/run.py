@@ -76,14 +76,17 @@ def write_demo_dataset(root: Path, frames: int) -> list[str]:
 
     Each scene becomes a nuScenes scene of its key frame and the 3 s after it (LIDAR_TOP-only
     lead-out samples), whose ego poses follow the scene's commands (:mod:`annotate.demo.motion`),
-    so ``realad reference`` reads the scene's direction, speed and emergency back from the motion.
+    so ``realad reference`` reads the scene's direction, speed and emergency back from the motion,
+    and a ``sample_annotation`` (instance, category, visibility) for every object the scene drew that
+    nuScenes has a category for (cars, pedestrians, cones, barriers), so grounding has real boxes.
     ``root/ground_truth.json`` maps each sample token to the scene's seed, commands, strategy and
     attributes, so the stored annotations can be compared with what the scenes show.
     """
     generated = [scenes.generate_scene(scenes.DEMO_SEED_BASE + i) for i in range(frames)]
     tokens = write_nuscenes_layout(root, [[s.image] for s in generated], version="v1.0-mini",
                                    motions=[motion.ego_motion(s.commands) for s in generated],
-                                   lead_out_samples=motion.FUTURE_SAMPLES)
+                                   lead_out_samples=motion.FUTURE_SAMPLES, objects=[[s.objects] for s in generated],
+                                   focal_per_width=scenes.FOCAL_PER_WIDTH)
     truth = {
         tok: {"seed": s.seed, "commands": s.commands, "strategy": s.strategy, "attributes": s.attributes}
         for tok, s in zip(tokens, generated)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from PIL import Image
 
 import schemas
-from annotate.demo.drawing import DEFAULT_SIZE, render
+from annotate.demo.drawing import DEFAULT_SIZE, FOCAL_PER_WIDTH, DrawnObject, render
 from annotate.demo.rules import LAYOUTS, command_probs, decide, free_side, sample_attributes
 
 #: The paper's template opening of a strategy answer (Strategy Prompt, appendix).
@@ -51,6 +51,8 @@ class Scene:
     commands: dict[str, str]
     strategy: str
     attributes: dict = field(default_factory=dict)
+    #: what the image shows that nuScenes annotates (:class:`annotate.demo.drawing.DrawnObject`)
+    objects: list[DrawnObject] = field(default_factory=list)
 
     @property
     def command_text(self) -> str:
@@ -160,9 +162,10 @@ def generate_scene(seed: int, size: tuple[int, int] = DEFAULT_SIZE) -> Scene:
     attrs = sample_attributes(rng)
     commands = decide(attrs)
     strategy = strategy_text(attrs, commands, random.Random(f"strategy-{seed}"))
-    image = render(attrs, random.Random(f"render-{seed}"), size=size, noise_seed=seed)
-    return Scene(seed=seed, image=image, commands=commands, strategy=strategy, attributes=attrs)
+    drawn: list[DrawnObject] = []
+    image = render(attrs, random.Random(f"render-{seed}"), size=size, noise_seed=seed, drawn=drawn)
+    return Scene(seed=seed, image=image, commands=commands, strategy=strategy, attributes=attrs, objects=drawn)
 
 
-__all__ = ["DEFAULT_SIZE", "DEMO_SEED_BASE", "HELDOUT_SEED_BASE", "LAYOUTS", "STRATEGY_PREFIX", "TRAIN_SEED_BASE", "Scene",
+__all__ = ["DEFAULT_SIZE", "DEMO_SEED_BASE", "FOCAL_PER_WIDTH", "DrawnObject", "HELDOUT_SEED_BASE", "LAYOUTS", "STRATEGY_PREFIX", "TRAIN_SEED_BASE", "Scene",
            "command_probs", "decide", "free_side", "generate_scene", "render", "sample_attributes", "strategy_text"]
