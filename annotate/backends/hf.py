@@ -12,7 +12,9 @@ Scheduling: greedy requests are grouped by (constrained, max_new_tokens), sorted
 and image size (so a batch holds similar shapes and pads little) and run ``batch_size`` at a time
 with ``do_sample=False``. Seeded requests run alone after :func:`seed_all`, with ``do_sample=True``
 at the backend's temperature / top-p (top-k off), so the answer for (request, seed) does not
-depend on what else was in the call. Answers come back in input order.
+depend on what else was in the call. Answers come back in input order, as
+:class:`annotate.backends.answer.Answer` s: ``length`` when the answer used all of
+``max_new_tokens`` without an end-of-sequence token, ``stop`` otherwise.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ import transformers
 from transformers import AutoModelForImageTextToText, AutoProcessor, LogitsProcessorList
 
 from annotate.backends import Backend, BackendError, BackendOptions, GenRequest
+from annotate.backends.answer import LENGTH, STOP, Answer
 from annotate.backends.constrained import CommandLogitsProcessor, CommandTrie
 from annotate.backends.runtime import resolve_dtype, seed_all, torch_device
 
@@ -147,7 +150,7 @@ class HFBackend(Backend):
             self._templates[prompt] = text
         return text
 
-    def _run(self, batch: list[GenRequest], *, seed: int | None) -> list[str]:
+    def _run(self, batch: list[GenRequest], *, seed: int | None) -> list[Answer]:
         """One ``generate`` call over requests that share constrained / max_new_tokens."""
         enc = self.processor(
             text=[self._chat_text(r.prompt) for r in batch],
@@ -173,4 +176,8 @@ class HFBackend(Backend):
             kwargs.update(do_sample=True, temperature=self.options.temperature, top_p=self.options.top_p, top_k=0)
         with torch.inference_mode():
             out = self.model.generate(**enc, **kwargs)
-        return self.processor.batch_decode(out[:, prompt_len:], skip_special_tokens=True)
+        new = out[:, prompt_len:]
+        ended = torch.isin(new, torch.tensor(self.eos_token_ids, device=new.device)).any(dim=1).tolist()
+        cut = new.shape[1] >= kwargs["max_new_tokens"]  # a sequence without EOS that used every token
+        texts = self.processor.batch_decode(new, skip_special_tokens=True)
+        return [Answer(t, STOP if e or not cut else LENGTH) for t, e in zip(texts, ended)]

@@ -71,6 +71,7 @@ from PIL import Image
 
 import schemas
 from annotate.backends import Backend, BackendError, BackendOptions, BackendUnavailable, GenRequest
+from annotate.backends.answer import Answer
 
 SERVER_KINDS = ("vllm", "sglang", "lmdeploy", "transformers", "generic")
 #: Consecutive failed requests that set a server aside.
@@ -696,9 +697,9 @@ class OpenAIBackend(Backend):
         raise RequestFailed(f"{self.options.max_retries + 1} attempt(s) failed; last: {last}")
 
 
-def _content(completion) -> str:
-    """The answer text of a chat completion; a response without one, or whose content is not a string of
-    valid Unicode, is malformed (retried)."""
+def _content(completion) -> Answer:
+    """The answer text of a chat completion with its ``finish_reason``; a response without one, or whose
+    content is not a string of valid Unicode, is malformed (retried)."""
     choices = getattr(completion, "choices", None)
     if not choices or not isinstance(choices, list):
         raise MalformedAnswer("the response has no choices")
@@ -711,7 +712,8 @@ def _content(completion) -> str:
     bad = schemas.unicode_problem(content)
     if bad:
         raise MalformedAnswer(f"the response's content is {bad}")
-    return content
+    reason = getattr(choices[0], "finish_reason", None)
+    return Answer(content, reason if isinstance(reason, str) else None)
 
 
 def _malformed(exc: BaseException) -> MalformedAnswer | None:
