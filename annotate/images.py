@@ -131,6 +131,15 @@ def load_image(path: str, max_pixels: int | None = None, max_image_pixels: int =
     return LoadedImage(img, None)
 
 
+#: The grey of the blind baseline's blank image (RGB): the middle of the 8-bit range.
+BLANK_GREY = (128, 128, 128)
+
+
+def blank_like(image: Image.Image) -> Image.Image:
+    """A mid-grey RGB image of ``image``'s size: what ``--image-policy blank`` sends instead of the frame."""
+    return Image.new("RGB", image.size, BLANK_GREY)
+
+
 def _decode(f: IO[bytes], path: str, budget: int, max_image_pixels: int,
             gate: PixelGate | None) -> tuple[Image.Image, int]:
     """(8-bit RGB image within the budget, pixels decoded at full size on the way)."""

@@ -1,7 +1,7 @@
 """The blind baseline: how much of a set's agreement does the image earn?
 
 ``realad annotate --image-policy blank`` asks the same model the same prompts with a mid-grey image
-of the frame's size instead of the frame (:data:`BLANK_GREY`), as its own annotation set. A model
+of the frame's size instead of the frame (:func:`annotate.images.blank_like`), as its own annotation set. A model
 that reads the scene loses agreement when blinded; what it keeps is what the prompt and the
 dataset's priors give away (DriveBench, 2025: driving VLMs answer plausibly with no image, with a
 go-straight bias).
@@ -21,10 +21,6 @@ from typing import Any
 
 from schemas import CATEGORIES
 from store import Store
-
-#: The grey of a blank image (RGB), the middle of the 8-bit range.
-BLANK_GREY = (128, 128, 128)
-IMAGE_POLICIES = ("frame", "blank")
 
 
 def blind_comparison(st: Store, rows_table: str, seeing: str, blind: str, *, reference: bool) -> dict[str, Any]:
@@ -50,4 +46,4 @@ def blind_comparison(st: Store, rows_table: str, seeing: str, blind: str, *, ref
     return out
 
 
-__all__ = ["BLANK_GREY", "IMAGE_POLICIES", "blind_comparison"]
+__all__ = ["blind_comparison"]
