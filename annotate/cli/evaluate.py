@@ -16,6 +16,7 @@ import typer
 from annotate.cli.common import SPLIT_OPTION, VERSION_OPTION, UsageError, cli_errors, reference_table
 from annotate.evaluate import compare_sets, evaluate
 from annotate.evaluate_plots import write_plots
+from annotate.quality import check_sections
 from annotate.review import read_reviews, score_reviews
 from store import open_store
 from store.outputs import check_output, check_output_folder, write_output, write_output_text
@@ -83,22 +84,31 @@ def register(app: typer.Typer) -> None:
         disagreements: str | None = typer.Option(None, "--disagreements", help="Write every disagreement "
                                                     "(set, key, category, annotation, reference) to this "
                                                     ".jsonl, .csv or .parquet file."),
+        section: list[str] | None = typer.Option(None, "--section", help="Only this section (repeatable): "
+                                                    "agreement, health, contradictions, flicker, grounding "
+                                                    "(docs/quality.md); default: every one there is data for."),
+        listed: list[str] | None = typer.Option(None, "--list", help="With --disagreements: what the file lists "
+                                                   "(repeatable): disagreement (default), contradiction, flicker, "
+                                                   "hallucination, health; then with kind and detail columns."),
         skip_bad: bool = typer.Option(False, "--skip-bad", help="Leave out unreadable shards (each is reported)."),
         human: list[str] | None = typer.Option(None, "--human", help="A review file that `realad report --review N`'s "
                                                 "page downloaded (repeatable: several reviewers, or one reviewer's "
                                                 "sessions): score what people judged instead, per set and field."),
     ) -> None:
-        """Agreement, macro-F1, Cohen's kappa, majority baseline and confusion matrices per set and category.
+        """Agreement, macro-F1, Cohen's kappa, majority baseline and confusion matrices per set and category,
+        then the strategies' health, strategy-command contradictions, flicker and grounding (docs/quality.md).
 
         E.g. `realad eval STORE --reference-root /data/nuscenes --source nuscenes --version v1.0-trainval`,
-        or `realad eval STORE --set A --against-set B` (model vs model, free vs constrained). With no
-        reference option, the reference the store keeps (`realad store add-reference`). With --human FILE:
+        or `realad eval STORE --set A --against-set B` (model vs model, free vs constrained, a blind set
+        against its seeing twin: with a reference too, how much of the agreement the image earns). With no
+        reference option, the reference the store keeps (`realad store add-reference`); a store that keeps
+        none gets the figures that need none (health, contradictions). With --human FILE:
         the share of each field reviewers judged right (95% Wilson interval), what they corrected, how often
         they sided with the annotation against the reference, and their agreement (Cohen's kappa).
         """
         with cli_errors():
-            given = [name for name, v in (("--reference", reference), ("--reference-root", reference_root),
-                                          ("--against-set", against_set)) if v is not None]
+            given = [name for name, v in (("--reference", reference), ("--reference-root", reference_root))
+                     if v is not None]
             if len(given) > 1:
                 raise UsageError("give one of --reference FILE, --reference-root ROOT --source S, or --set A "
                                  f"--against-set B (got {' and '.join(given)}); none: the store's own reference")
@@ -111,6 +121,9 @@ def register(app: typer.Typer) -> None:
                 typer.echo(_human(store, human, skip_bad, given and (reference, reference_root, source, version, split),
                                   as_json))
                 return
+            if listed and not disagreements:
+                raise UsageError("--list names what --disagreements FILE lists; give --disagreements FILE")
+            sections = check_sections(section)
             if disagreements:  # before the work: never inside a store, a known suffix
                 disagreements_suffix(disagreements)
                 check_output(disagreements, "--disagreements", [store])
@@ -119,17 +132,18 @@ def register(app: typer.Typer) -> None:
             with open_store(store, skip_bad=skip_bad) as st:
                 for item in st.skipped:
                     typer.echo(f"warning: skipped {item}", err=True)
-                if against_set is not None:
-                    report = compare_sets(st, set_id, against_set, categories=category)
-                elif given:
-                    table, info = reference_table(reference, reference_root, source, version, split)
-                    report = evaluate(st, table, set_id, categories=category, reference_info=info)
-                else:  # the reference the store keeps (realad store add-reference)
-                    report = evaluate(st, None, set_id, categories=category)
+                table, info = reference_table(reference, reference_root, source, version, split) if given else (None, None)
+                if against_set is not None:  # the other set gives the rows; a reference only for the blind figures
+                    report = compare_sets(st, set_id, against_set, categories=category, reference=table)
+                else:  # none given: the reference the store keeps (realad store add-reference), if any
+                    report = evaluate(st, table, set_id, categories=category, reference_info=info,
+                                      sections=sections if section else None)
             if plots:
                 for path in write_plots(report, plots):
                     typer.echo(f"wrote {path}", err=True)
             if disagreements:
-                write_disagreements(report.all_disagreements(), disagreements)
+                kinds = [k for x in (listed or ["disagreement"]) for k in x.split(",") if k]
+                write_disagreements(report.all_disagreements() if kinds == ["disagreement"] else report.listed(kinds),
+                                    disagreements)
                 typer.echo(f"wrote {disagreements}", err=True)
         typer.echo(json.dumps(report.to_dict()) if as_json else report.to_text())

@@ -25,13 +25,24 @@ annotation, reference) for a closer look (``realad show STORE KEY``).
 
 The package: :mod:`annotate.evaluate.metrics` (the figures of a confusion matrix),
 :mod:`annotate.evaluate.results` (the report objects and their text), :mod:`annotate.evaluate.compare`
-(the comparison). Everything is computed with numpy from the confusion matrix; ``tests/annotate/test_evaluate.py`` checks
+(the comparison, and the quality sections of :mod:`annotate.quality` from the same one pass).
+Everything is computed with numpy from the confusion matrix; ``tests/annotate/test_evaluate.py`` checks
 the figures against scikit-learn. Store rows are read once per set through DuckDB
 (:meth:`store.Store.sql` over the ``annotations`` view) and joined to the reference with Arrow,
 so a few million frames cost seconds.
 """
-from annotate.evaluate.compare import EvalError, check_reference, compare_sets, evaluate, stored_reference
+from annotate.evaluate.compare import (
+    EvalError,
+    NoReference,
+    check_reference,
+    compare_sets,
+    evaluate,
+    quality,
+    stored_reference,
+)
 from annotate.evaluate.metrics import Figures, Paired, confusion_matrix, figures, mcnemar_p, wilson_interval
-from annotate.evaluate.results import DISAGREEMENT_SCHEMA, CategoryReport, EvalReport, SetReport
+from annotate.evaluate.results import DISAGREEMENT_SCHEMA, LIST_KINDS, CategoryReport, EvalReport, SetReport
 
-__all__ = ["CategoryReport", "DISAGREEMENT_SCHEMA", "EvalError", "EvalReport", "Figures", "Paired", "SetReport", "check_reference", "compare_sets", "confusion_matrix", "evaluate", "figures", "mcnemar_p", "stored_reference", "wilson_interval"]
+__all__ = ["CategoryReport", "DISAGREEMENT_SCHEMA", "EvalError", "EvalReport", "Figures", "LIST_KINDS", "NoReference",
+           "Paired", "SetReport", "check_reference", "compare_sets", "confusion_matrix", "evaluate", "figures",
+           "mcnemar_p", "quality", "stored_reference", "wilson_interval"]

@@ -15,6 +15,17 @@ import pyarrow.compute as pc
 
 from annotate.evaluate.metrics import Paired, figures, mcnemar_p
 from annotate.evaluate.results import DISAGREEMENT_SCHEMA, CategoryReport, EvalReport, SetReport
+from annotate.quality.blind import blind_comparison
+from annotate.quality.grounding import Boxes
+from annotate.quality.rows import QualityRows
+from annotate.quality.sections import (
+    NO_REFERENCE_SECTIONS,
+    SECTIONS,
+    SetQuality,
+    blind_pairs,
+    check_sections,
+    set_quality,
+)
 from annotate.reference import DATASETS, load_reference, reference_info
 from schemas import CATEGORIES, OPTIONS
 from schemas.errors import RealadError
@@ -24,6 +35,10 @@ from store.references import reference_path
 
 class EvalError(RealadError, ValueError):
     """The comparison cannot be made as asked (no shared keys, wrong dataset, bad reference, ...)."""
+
+
+class NoReference(EvalError):
+    """The store keeps no reference and none was given (``evaluate`` then gives the figures that need none)."""
 
 
 # -- the comparison ---------------------------------------------------------------------------------
@@ -84,7 +99,6 @@ def check_reference(reference: pa.Table, where: str = "reference") -> pa.Table:
 
 
 _REF_TABLE = "_realad_eval_reference"
-_ROWS_TABLE = "_realad_eval_rows"
 
 
 def _set_table(st: Store, set_id: str) -> pa.Table:
@@ -98,34 +112,36 @@ class _Joined:
     """The evaluated sets' rows joined to the reference, materialised once in a DuckDB temp table.
 
     One pass over the ``annotations`` view (its newest-wins window is the costly part) serves the
-    dataset check and every set: each category is then a GROUP BY over (reference, annotation) and
-    the disagreements one filtered scan. ``close()`` drops the table (``contextlib.closing``).
+    dataset check, every set's agreement and every quality section: the table is
+    :class:`annotate.quality.rows.QualityRows` with the reference's columns (``in_ref``,
+    ``ref_<category>``); each category is then a GROUP BY over (reference, annotation) and the
+    disagreements one filtered scan. ``close()`` drops the table (``contextlib.closing``).
     """
 
     def __init__(self, st: Store, ids: Sequence[str], ref: pa.Table, categories: Sequence[str]) -> None:
         self.st, self.ref, self.categories = st, ref, tuple(categories)
         self._con = st.connection()
         self._con.register(_REF_TABLE, ref)
+        self.rows: QualityRows | None = None
         try:
-            ann = ", ".join(f"CASE WHEN a.command_valid THEN a.{c}::VARCHAR END AS {c}" for c in categories)
-            refs = ", ".join(f"r.{c} AS ref_{c}" for c in categories)
-            st.execute(f"CREATE OR REPLACE TEMP TABLE {_ROWS_TABLE} AS SELECT a.annotation_set::VARCHAR AS annotation_set, "
-                   f"a.key, a.source::VARCHAR AS source, r.key IS NOT NULL AS in_ref, {ann}, {refs} "
-                   f"FROM annotations AS a LEFT JOIN {_REF_TABLE} AS r ON a.key = r.key "
-                   "WHERE list_contains($ids, a.annotation_set)", {"ids": list(ids)})
+            refs = ", ".join(f"r.{c} AS ref_{c}" for c in CATEGORIES)
+            self.rows = QualityRows(st, ids, extra=f"r.key IS NOT NULL AS in_ref, {refs}",
+                                    joins=f"LEFT JOIN {_REF_TABLE} AS r ON a.key = r.key")
+            self.table = self.rows.table
         except BaseException:
             self.close()
             raise
 
     def close(self) -> None:
-        self.st.execute(f"DROP TABLE IF EXISTS {_ROWS_TABLE}")
+        if self.rows is not None:
+            self.rows.close()
         self._con.unregister(_REF_TABLE)
 
     def sources(self) -> set[str]:
-        return set(self.st.sql(f"SELECT DISTINCT source FROM {_ROWS_TABLE}").column("source").to_pylist())
+        return set(self.st.sql(f"SELECT DISTINCT source FROM {self.table}").column("source").to_pylist())
 
     def example_key(self) -> str | None:
-        return self.st.sql(f"SELECT min(key) AS k FROM {_ROWS_TABLE}").column("k")[0].as_py()
+        return self.st.sql(f"SELECT min(key) AS k FROM {self.table}").column("k")[0].as_py()
 
     def paired(self, a: str, b: str) -> list[Paired]:
         """Per compared category, the two sets' correctness on the frames both answered and the reference states."""
@@ -138,7 +154,7 @@ class _Joined:
                 f"count(*) FILTER (WHERE y.{cat} = y.ref_{cat}) AS right_b, "
                 f"count(*) FILTER (WHERE x.{cat} = x.ref_{cat} AND y.{cat} <> y.ref_{cat}) AS only_a, "
                 f"count(*) FILTER (WHERE x.{cat} <> x.ref_{cat} AND y.{cat} = y.ref_{cat}) AS only_b "
-                f"FROM {_ROWS_TABLE} AS x JOIN {_ROWS_TABLE} AS y ON x.key = y.key "
+                f"FROM {self.table} AS x JOIN {self.table} AS y ON x.key = y.key "
                 f"WHERE x.annotation_set = $a AND y.annotation_set = $b AND x.{cat} IS NOT NULL "
                 f"AND y.{cat} IS NOT NULL AND x.ref_{cat} IS NOT NULL", {"a": a, "b": b}).to_pylist()[0]
             n = int(t["n"])
@@ -149,7 +165,7 @@ class _Joined:
     def report(self, set_id: str, info: dict[str, Any], ref_name: str) -> SetReport:
         """One set's figures against the reference."""
         st, p = self.st, {"s": set_id}
-        rows = f"{_ROWS_TABLE} WHERE annotation_set = $s"
+        rows = f"{self.table} WHERE annotation_set = $s"
         totals = st.sql(f"SELECT count(*) AS frames, count(*) FILTER (WHERE in_ref) AS with_ref FROM {rows}", p)
         frames, with_ref = (int(totals.column(c)[0].as_py()) for c in ("frames", "with_ref"))
         reports: dict[str, CategoryReport] = {}
@@ -208,7 +224,7 @@ def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
     """The reference a store keeps (``realad store add-reference``) and what describes it in a report."""
     path = reference_path(st.root)
     if not path.is_file():
-        raise EvalError(f"store {st.root} keeps no reference: give --reference FILE or --reference-root ROOT "
+        raise NoReference(f"store {st.root} keeps no reference: give --reference FILE or --reference-root ROOT "
                         "--source nuscenes|bench2drive, or keep one in the store with `realad store add-reference "
                         "STORE FILE`")
     table = load_reference(path)
@@ -216,34 +232,75 @@ def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
     return table, {"stored": str(path), **{k: info[k] for k in ("root", "source_options", "rules") if k in info}}
 
 
+def _boxes_for(reference_info: dict[str, Any] | None, datasets: Sequence[str]) -> Boxes | None:
+    """The nuScenes boxes of the dataset the reference was computed from, when its folder is here."""
+    from annotate.quality.grounding import nuscenes_boxes
+
+    info = reference_info or {}
+    root = info.get("root")
+    if datasets != ["nuscenes"] or not root or not os.path.isdir(root):
+        return None
+    version = (info.get("source_options") or {}).get("version") or "v1.0-mini"
+    return nuscenes_boxes(root, version)
+
+
+def _quality(rows: QualityRows, ids: Sequence[str], infos: dict[str, dict[str, Any]], secs: Sequence[str], *,
+             reference: bool, boxes: Boxes | None, embeddings: bool,
+             frames: bool) -> tuple[dict[str, SetQuality], list[dict[str, Any]]]:
+    """Each set's asked quality sections and the blind pairs, from one rows table."""
+    quality = {sid: set_quality(rows, sid, infos.get(sid, {}), secs, reference=reference, boxes=boxes,
+                                embeddings=embeddings, frames=frames) for sid in ids} if secs else {}
+    blind = [blind_comparison(rows, a, b, reference=reference) for a, b in blind_pairs(infos, ids)]
+    return quality, blind
+
+
 def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_id: str | None = None, *,
-             categories: Sequence[str] | None = None, reference_info: dict[str, Any] | None = None) -> EvalReport:
-    """Each annotation set of ``store`` (or only ``set_id``, a unique prefix works) against ``reference``.
+             categories: Sequence[str] | None = None, reference_info: dict[str, Any] | None = None,
+             sections: Sequence[str] | None = None, boxes: Boxes | None = None, embeddings: bool = True,
+             frames: bool = True) -> EvalReport:
+    """Each annotation set of ``store`` (or only ``set_id``, a unique prefix works) against ``reference``,
+    and the quality sections of :mod:`annotate.quality`, from one pass over the store.
 
     ``reference`` has ``key``, optionally ``dataset``, and ``direction``/``lane``/``speed``/
     ``emergency`` (canonical option names or null), as :func:`annotate.reference.compute_reference`
     and :func:`annotate.reference.load_reference` give it; a category the reference never states
     (nuScenes lane) is left out and said so in ``not_compared``. ``None``: the reference the store
-    keeps (:func:`stored_reference`). ``reference_info`` describes it in the report (path or root,
-    ...). ``store`` is a folder or an open :class:`store.Store`.
+    keeps (:func:`stored_reference`); a store that keeps none gets the sections that need no
+    reference (:data:`annotate.quality.NO_REFERENCE_SECTIONS`, and flicker where frames have a time).
+    ``reference_info`` describes it in the report (path or root, ...). ``store`` is a folder or an
+    open :class:`store.Store`.
+
+    ``sections`` (``agreement``, ``health``, ``contradictions``, ``flicker``, ``grounding``; default all)
+    picks what is computed; grounding needs ``boxes`` (:func:`annotate.quality.grounding.nuscenes_boxes`),
+    taken from the reference's dataset root when it is a nuScenes folder on this machine.
+    ``embeddings=False`` skips the near-duplicate search; ``frames=False`` keeps the quality sections to
+    counts and examples (every flagged frame is listed only with ``frames``: ``--json``, ``--list``).
 
     Raises :class:`EvalError` when no key of the evaluated sets is in the reference, when the
     reference is for another dataset than the store's rows (their ``source``), for a bad reference,
-    an unknown category or no reference at all; :class:`store.AnnotationSetError` (listing the sets)
-    for an unknown set.
+    an unknown category or section; :class:`store.AnnotationSetError` (listing the sets) for an unknown set.
     """
     cats = _check_categories(categories)
+    secs = check_sections(sections)
+    quality_secs = [x for x in secs if x in SECTIONS]
     st, owned = _open(store)
     try:
+        ids = _sets_to_evaluate(st, set_id)
+        infos = {s["id"]: s for s in st.annotation_sets()}
         if reference is None:
-            reference, stored = stored_reference(st)
+            try:
+                reference, stored = stored_reference(st)
+            except NoReference:
+                if "agreement" in secs and sections:
+                    raise
+                return _without_reference(st, ids, infos, quality_secs, embeddings, frames)
             reference_info = {**stored, **(reference_info or {})}
         ref = check_reference(reference)
         datasets = sorted(set(pc.unique(ref.column("dataset").drop_null()).to_pylist()))
         info = {"kind": "reference", **(reference_info or {}), "dataset": ", ".join(datasets) or None,
                 "keys": ref.num_rows}
-        ids = _sets_to_evaluate(st, set_id)
-        infos = {s["id"]: s for s in st.annotation_sets()}
+        if "grounding" in quality_secs and boxes is None:
+            boxes = _boxes_for(reference_info, datasets)
         with closing(_Joined(st, ids, ref, cats)) as joined:
             _check_dataset(joined.sources(), datasets)
             reports = [joined.report(sid, infos.get(sid, {}), "the reference") for sid in ids]
@@ -252,18 +309,70 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
                                 f"store rows, {ref.num_rows} reference keys; e.g. store {joined.example_key()!r}, "
                                 f"reference {ref.column('key')[0].as_py() if ref.num_rows else None!r}): was the "
                                 "reference made from the dataset (version, split) that was annotated?")
-            paired = [p for i, a in enumerate(ids) for b in ids[i + 1:] for p in joined.paired(a, b)]
-        return EvalReport(str(st.root), info, reports, paired)
+            if "agreement" not in secs:
+                reports = [SetReport(r.set_id, r.info, r.frames, r.with_reference, {}, {}) for r in reports]
+            paired = [p for i, a in enumerate(ids) for b in ids[i + 1:] for p in joined.paired(a, b)] \
+                if "agreement" in secs else []
+            quality, blind = _quality(joined.rows, ids, infos, quality_secs, reference=True, boxes=boxes,
+                                      embeddings=embeddings, frames=frames)
+        for r in reports:
+            r.quality = quality.get(r.set_id)
+        return EvalReport(str(st.root), info, reports, paired, blind)
     finally:
         if owned:
             st.close()
 
 
+def _without_reference(st: Store, ids: Sequence[str], infos: dict[str, dict[str, Any]], secs: Sequence[str],
+                       embeddings: bool, frames: bool) -> EvalReport:
+    """The report of a store with no reference: the quality sections that need none."""
+    secs = [x for x in secs if x in NO_REFERENCE_SECTIONS or x == "flicker"]
+    with closing(QualityRows(st, ids)) as rows:
+        counts = dict(zip(*st.sql(f"SELECT annotation_set, count(*) AS n FROM {rows.table} GROUP BY 1")
+                          .to_pydict().values()))
+        quality, blind = _quality(rows, ids, infos, secs, reference=False, boxes=None, embeddings=embeddings,
+                                  frames=frames)
+    reports = [SetReport(sid, infos.get(sid, {}), int(counts.get(sid, 0)), 0, {}, {}, quality=quality.get(sid))
+               for sid in ids]
+    for r in reports:
+        if r.quality is not None and "grounding" not in secs:
+            r.quality.skipped.pop("grounding", None)
+    return EvalReport(str(st.root), {"kind": "none"}, reports, [], blind)
+
+
+def quality(store: str | os.PathLike | Store, set_id: str | None = None, *, sections: Sequence[str] | None = None,
+            reference: pa.Table | None = None, dataset_root: str | os.PathLike | None = None, source: str | None = None,
+            version: str = "v1.0-mini", embeddings: bool = True) -> EvalReport:
+    """The quality figures of every set of ``store`` (or ``set_id``), for notebooks: :func:`evaluate` with
+    the quality sections only (``sections`` picks among :data:`annotate.quality.SECTIONS`); each set's
+    ``quality`` and the report's ``blind`` pairs hold them.
+
+    ``reference`` (None: the store's own, if it keeps one) adds the reference's flicker beside the
+    set's and the blind baseline's agreements; ``dataset_root`` with ``source="nuscenes"`` adds
+    grounding against its boxes (:func:`annotate.quality.grounding.nuscenes_boxes`).
+    """
+    from annotate.quality import QualityError
+    from annotate.quality.grounding import nuscenes_boxes
+
+    secs = [x for x in check_sections(sections) if x in SECTIONS]
+    boxes = None
+    if "grounding" in secs and dataset_root is not None:
+        if source != "nuscenes":
+            raise QualityError(f"grounding reads nuScenes boxes; source {source!r} has none here")
+        boxes = nuscenes_boxes(dataset_root, version)
+    return evaluate(store, reference, set_id, sections=secs, boxes=boxes, embeddings=embeddings)
+
+
 def compare_sets(store: str | os.PathLike | Store, set_id: str, against_set: str, *,
-                 categories: Sequence[str] | None = None) -> EvalReport:
+                 categories: Sequence[str] | None = None, reference: pa.Table | None = None) -> EvalReport:
     """The figures of ``set_id`` against ``against_set`` of the same store (which plays the reference:
     rows of the confusion matrices). Only frames both sets annotated validly are compared; coverage is
-    out of ``set_id``'s frames."""
+    out of ``set_id``'s frames.
+
+    When one of the two is a blank-image set (``image_policy`` blank, the blind baseline), the report's
+    ``blind`` says per category how much of the agreement the image earns, against ``reference``
+    (None: the store's own, if it keeps one; with neither, how often the blank image changes the answer).
+    """
     cats = _check_categories(categories)
     st, owned = _open(store)
     try:
@@ -280,7 +389,26 @@ def compare_sets(store: str | os.PathLike | Store, set_id: str, against_set: str
             raise EvalError(f"annotation sets {a} and {b} share no key ({report.frames} and {ref.num_rows} frames)")
         ref_info = {"kind": "annotation_set", "annotation_set": b, "model_id": infos[b].get("model_id"),
                     "command_mode": infos[b].get("command_mode"), "keys": ref.num_rows}
-        return EvalReport(str(st.root), ref_info, [report])
+        blind = []
+        policies = {x: infos[x].get("image_policy", "frame") for x in (a, b)}
+        if sorted(policies.values()) == ["blank", "frame"]:
+            seeing, blank = (a, b) if policies[b] == "blank" else (b, a)
+            if reference is None:
+                try:
+                    reference = stored_reference(st)[0]
+                except NoReference:
+                    reference = None
+            blind = [_blind(st, seeing, blank, None if reference is None else check_reference(reference))]
+        return EvalReport(str(st.root), ref_info, [report], blind=blind)
     finally:
         if owned:
             st.close()
+
+
+def _blind(st: Store, seeing: str, blank: str, ref: pa.Table | None) -> dict[str, Any]:
+    """The blind comparison of two sets, against ``ref`` when given (one more pass over their rows)."""
+    if ref is None:
+        with closing(QualityRows(st, [seeing, blank])) as rows:
+            return blind_comparison(rows, seeing, blank, reference=False)
+    with closing(_Joined(st, [seeing, blank], ref, CATEGORIES)) as joined:
+        return blind_comparison(joined.rows, seeing, blank, reference=True)

@@ -3,13 +3,14 @@
 the text the command prints."""
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import pyarrow as pa
 
 from annotate.evaluate.metrics import Figures, Paired
+from annotate.quality.sections import QualityError, SetQuality, blind_text, set_text
 
 
 @dataclass
@@ -55,6 +56,8 @@ class SetReport:
     categories: dict[str, CategoryReport]
     not_compared: dict[str, str]  # category -> why it has no figures
     disagreements: pa.Table = field(default_factory=DISAGREEMENT_SCHEMA.empty_table)
+    #: health, contradictions, flicker, grounding (annotate.quality), when asked for
+    quality: SetQuality | None = None
 
     def to_dict(self, disagreements: bool = False) -> dict[str, Any]:
         out = {"annotation_set": self.set_id,
@@ -65,7 +68,16 @@ class SetReport:
                "not_compared": dict(self.not_compared), "disagreement_count": self.disagreements.num_rows}
         if disagreements:
             out["disagreements"] = self.disagreements.to_pylist()
+        if self.quality is not None:  # with every flagged frame by key, where they were listed
+            out["quality"] = self.quality.to_dict(keys=True)
         return out
+
+
+#: What ``realad eval --disagreements FILE --list KIND`` can list besides the disagreements.
+LIST_KINDS: tuple[str, ...] = ("disagreement", "contradiction", "flicker", "hallucination", "health")
+_LIST_SCHEMA = pa.schema([("annotation_set", pa.string()), ("kind", pa.string()), ("key", pa.string()),
+                          ("category", pa.string()), ("annotation", pa.string()), ("reference", pa.string()),
+                          ("detail", pa.string())])
 
 
 @dataclass
@@ -77,6 +89,8 @@ class EvalReport:
     sets: list[SetReport]
     #: with two or more sets against a reference: each pair, per category, on their shared frames
     paired: list[Paired] = field(default_factory=list)
+    #: each blank-image set against its seeing twin (annotate.quality.blind)
+    blind: list[dict[str, Any]] = field(default_factory=list)
 
     def set(self, set_id: str) -> SetReport:
         """The report of one set (a unique prefix of its id works)."""
@@ -93,10 +107,44 @@ class EvalReport:
             return DISAGREEMENT_SCHEMA.insert(0, pa.field("annotation_set", pa.string())).empty_table()
         return pa.concat_tables(parts)
 
+    def listed(self, kinds: Sequence[str] = ("disagreement",)) -> pa.Table:
+        """Every set's flagged frames of ``kinds`` (:data:`LIST_KINDS`) in one table: annotation_set, kind,
+        key, category, annotation (the set's option, or the named object), reference, detail."""
+        unknown = [k for k in kinds if k not in LIST_KINDS]
+        if unknown:
+            raise QualityError(f"--list {', '.join(unknown)}: not one of {', '.join(LIST_KINDS)}")
+        rows: list[dict[str, Any]] = []
+        for s in self.sets:
+            base = {"annotation_set": s.set_id}
+            if "disagreement" in kinds:
+                rows += [{**base, "kind": "disagreement", **d, "detail": None} for d in s.disagreements.to_pylist()]
+            q = s.quality
+            if q is None:
+                continue
+            if "contradiction" in kinds and q.contradictions is not None:
+                rows += [{**base, "kind": "contradiction", "key": f["key"], "category": f["category"],
+                          "annotation": f["command"], "reference": None,
+                          "detail": f"the strategy {f['verdict']} {'/'.join(f['options'])} ({f['cues']})"}
+                         for f in q.contradictions.rows()]
+            if "flicker" in kinds and q.flicker is not None:
+                rows += [{**base, "kind": "flicker", "key": f["key"], "category": f["category"], "annotation": f["option"],
+                          "reference": None, "detail": f"{f['before']} -> {f['option']} -> {f['after']}"}
+                         for f in q.flicker.frames.to_pylist()]
+            if "hallucination" in kinds and q.grounding is not None:
+                rows += [{**base, "kind": "hallucination", "key": h["key"], "category": None, "annotation": h["mention"],
+                          "reference": None, "detail": f"no {h['mention']} box in view"}
+                         for h in q.grounding.hallucinations.to_pylist()]
+            if "health" in kinds and q.health is not None:
+                rows += [{**base, "kind": "health", "key": k, "category": None, "annotation": None, "reference": None,
+                          "detail": reason} for reason, keys in q.health.flagged.items() for k in keys.to_pylist()]
+        return pa.Table.from_pylist(rows, schema=_LIST_SCHEMA) if rows else _LIST_SCHEMA.empty_table()
+
     def to_dict(self, disagreements: bool = False) -> dict[str, Any]:
         """Plain data (what ``realad eval --json`` prints); ``disagreements=True`` lists them per set."""
         return {"store": self.store, "reference": dict(self.reference),
-                "sets": [s.to_dict(disagreements) for s in self.sets], "paired": [p.to_dict() for p in self.paired]}
+                "sets": [s.to_dict(disagreements) for s in self.sets], "paired": [p.to_dict() for p in self.paired],
+                "blind": list(self.blind)}
+
 
     def to_text(self, confusion: bool = True) -> str:
         """A readable report: a table of figures per set, then its confusion matrices."""
@@ -116,6 +164,9 @@ def _num(x: float | None) -> str:
 
 
 def _describe_reference(ref: dict[str, Any]) -> str:
+    if ref.get("kind") == "none":
+        return ("no reference (none given and the store keeps none): no agreement; the figures that need none "
+                "follow (give --reference FILE or --reference-root ROOT --source S for the rest)")
     if ref.get("kind") == "annotation_set":
         return (f"annotation set {ref['annotation_set']} (model {ref.get('model_id')}, {ref.get('command_mode')} mode; "
                 "it gives the rows of the confusion matrices)")
@@ -132,8 +183,15 @@ def _text(report: EvalReport, confusion: bool) -> Iterable[str]:
     for s in report.sets:
         info = s.info
         yield ""
+        policy = info.get("image_policy", "frame")
         yield (f"annotation set {s.set_id}: model {info.get('model_id')}, {info.get('command_mode')} mode, "
-               f"prompts {info.get('strategy_prompt_id')} / {info.get('command_prompt_id')}")
+               f"prompts {info.get('strategy_prompt_id')} / {info.get('command_prompt_id')}"
+               + (f", image policy {policy}" if policy != "frame" else ""))
+        if not s.categories and not s.not_compared:  # no reference, or agreement not asked for
+            yield f"  {s.frames} frames in the store"
+            if s.quality is not None:
+                yield from set_text(s.quality)
+            continue
         other = f"annotation set {report.reference['annotation_set']}" if against else "the reference"
         yield f"  {s.frames} frames in the store, {s.with_reference} of them in {other}"
         rows = [head]
@@ -158,6 +216,10 @@ def _text(report: EvalReport, confusion: bool) -> Iterable[str]:
                     yield from _confusion_text(cat, r.figures, against)
         yield (f"  {s.disagreements.num_rows} disagreement(s)"
                + (" (--disagreements FILE lists them; `realad show STORE KEY` shows a frame)" if s.disagreements.num_rows else ""))
+        if s.quality is not None:
+            yield ""
+            yield from set_text(s.quality)
+    yield from blind_text(report.blind)
     if report.paired:
         yield ""
         yield "set against set, on the frames both answered validly and the reference states (McNemar's test):"

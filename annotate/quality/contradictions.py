@@ -60,7 +60,8 @@ def contradictions(st: Store, rows_table: str, set_id: str) -> Contradictions:
     p = {"s": set_id}
     cats = ", ".join(CATEGORIES)
     combos = st.sql(f"SELECT text_id, any_value(strategy_text) AS t, {cats}, count(*) AS n FROM {rows_table} "
-                    f"WHERE annotation_set = $s AND command_valid GROUP BY text_id, {cats}", p).to_pylist()
+                    f"WHERE annotation_set = $s AND command_valid GROUP BY text_id, {cats} "
+                    f"ORDER BY text_id, {cats}", p).to_pylist()
     readings: dict[int, Any] = {}
     stats = {c: {"read": 0, "contradicting": 0} for c in CATEGORIES}
     bad: list[dict[str, Any]] = []

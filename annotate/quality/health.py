@@ -144,7 +144,7 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
                         THEN 1 - len(list_distinct(list_transform(range(1, len(w) - 2),
                                                                   lambda i: array_to_string(w[i:i+3], ' ')))) / (len(w) - 3)
                         ELSE 0 END AS rep4
-            FROM w""", p)
+            FROM w ORDER BY k NULLS FIRST""", p)  # a fixed order: ties in the examples fall the same way every time
         cut = st.sql(f"SELECT count(*) FILTER (WHERE strategy_finish = 'length') AS final, "
                      f"count(*) FILTER (WHERE strategy_cut > 0) AS any_attempt, "
                      f"count(*) FILTER (WHERE strategy_finish IS NULL AND strategy_text IS NOT NULL) AS unknown "

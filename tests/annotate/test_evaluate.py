@@ -372,7 +372,7 @@ def test_eval_refusals_are_one_line_and_exit_2(store, ref_file, tmp_path):
     b2d = tmp_path / "b2d.parquet"
     pq.write_table(reference_table([dict(r, dataset="bench2drive") for r in reference_rows()]), b2d)
     assert "reference is for bench2drive" in _error_line(_realad("eval", store, "--reference", b2d))
-    assert "keeps no reference" in _error_line(_realad("eval", store))
+    assert "keeps no reference" in _error_line(_realad("eval", store, "--section", "agreement"))
     assert "give one of" in _error_line(_realad("eval", store, "--reference", ref_file, "--reference-root", tmp_path))
     assert "needs --source" in _error_line(_realad("eval", store, "--reference-root", tmp_path))
 
