@@ -1,4 +1,5 @@
-"""Benchmark: ``realad eval`` (annotate.evaluate) on a large store, against pandas + scikit-learn in the same run.
+"""Benchmark: ``realad eval`` (annotate.evaluate) on a large store, against pandas + scikit-learn in the same run,
+and what the quality sections (annotate.quality) add to it.
 
     python -m bench.evaluate [--quick] [--frames N]
 
@@ -7,8 +8,13 @@ at random) and a reference over the same keys, in the shape ``realad reference``
 keys absent, 5% of the speeds null (scene ends), lane null throughout (nuScenes), and each other
 value the annotation's in 70% of the frames, a random option otherwise.
 
-Ours: :func:`annotate.evaluate.evaluate` from an open store (every figure, confusion matrices and
-the sorted disagreement list). Baseline, what one writes by hand: the same rows through
+Every row carries a nuScenes-like ``meta`` (40 frames a scene, 2 Hz timestamps), so flicker has
+frames in order; strategies are bench.store's (64 distinct texts per 100k rows: a collapsed store).
+
+Ours: :func:`annotate.evaluate.evaluate` from an open store, agreement only (``--section
+agreement``: every figure, confusion matrices and the sorted disagreement list), then with every
+section there is data for (health with its near-duplicate search, contradictions, flicker), back to
+back on the same open store: their ratio is the cost of the quality figures. Baseline, what one writes by hand: the same rows through
 ``Store.sql(...).to_pandas()``, a pandas merge with the reference, options as integer codes, scikit-learn's
 ``confusion_matrix``, ``f1_score(average="macro")`` and ``cohen_kappa_score`` per category, and the
 disagreements filtered and sorted in pandas. Both must give the same figures (checked here).
@@ -49,6 +55,11 @@ def build(root: Path, frames: int) -> pa.Table:
     parts = []
     for start in range(0, frames, CHUNK):
         t = synthetic_table(start, min(CHUNK, frames - start), DIM)
+        i = np.arange(start, start + t.num_rows)
+        meta = pc.binary_join_element_wise('{"scene_token": "scene-', pa.array((i // 40).astype(str)),
+                                           '", "timestamp": ', pa.array((1_533_151_603_547_590 + (i % 40) * 500_000)
+                                                                        .astype(str)), "}", "")
+        t = t.set_column(t.schema.get_field_index("meta"), "meta", meta)
         writer.write(t)
         n = t.num_rows
         cols = {"key": t.column("key"), "dataset": pa.array(["nuscenes"] * n), "lane": pa.nulls(n, pa.string())}
@@ -109,8 +120,11 @@ def main() -> None:
             base, base_dis = baseline(st, ref)
             t_base = time.perf_counter() - t
             t = time.perf_counter()
-            report = evaluate(st, ref)
+            report = evaluate(st, ref, sections=["agreement"])
             t_ours = time.perf_counter() - t
+            t = time.perf_counter()
+            full = evaluate(st, ref)
+            t_full = time.perf_counter() - t
         (s,) = report.sets
         for cat in CATS:
             f = s.categories[cat].figures
@@ -124,6 +138,13 @@ def main() -> None:
         for cat in CATS:
             f = s.categories[cat].figures
             print(f"  {cat}: compared {f.compared:,}, agreement {f.agreement:.3f}, kappa {f.kappa:.3f}")
+        (q,) = full.sets
+        assert q.categories["direction"].figures.agreement == s.categories["direction"].figures.agreement
+        h, c, fl = q.quality.health, q.quality.contradictions, q.quality.flicker
+        print(f"realad eval with the quality sections (health, contradictions, flicker): {t_full:.2f} s = "
+              f"{t_full / t_ours:.2f}x agreement alone; {h.collapse['distinct']:,} distinct strategies "
+              f"(near-duplicates: {h.collapse['method']}), {sum(v['read'] for v in c.categories.values()):,} "
+              f"category verdicts read, {fl.ordered:,} frames in {fl.scenes:,} scenes for flicker")
 
 
 if __name__ == "__main__":

@@ -20,8 +20,10 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from schemas import CATEGORIES, OPTIONS
+from store import sidecar
 from store.confine import check_statements, confine, connect
 from store.embedfn import StoreEncoder, uses_embed
 from store.errors import (
@@ -39,7 +41,7 @@ from store.reviews import VIEW as REVIEW_VIEW
 from store.reviews import attach_reviews
 from store.runs import embedding_origins, served_by
 from store.selection import SET_ID_RE, enclosed, matching_sets, selected_keys
-from store.setarrays import PACKED, PACKED_WIDTH, SPECS, SetArrays, packed_view
+from store.setarrays import PACKED, PACKED_WIDTH, SPECS, Piece, SetArrays, fill_piece, packed_view
 from store.shards import Shard, StoreContents, load_contents
 from store.vectors import exact_topk, normalise_rows
 from store.views import create_views
@@ -271,6 +273,37 @@ class Store:
             if r["run_id"] in served:
                 r["served_by"] = served[r["run_id"]]
         return rows
+
+    # -- embeddings by position ------------------------------------------------------------------------
+    def embeddings_at(self, shards: Sequence[str], rows: Sequence[int]) -> np.ndarray:
+        """The embeddings (N, D) float32 of the rows at (``shards[i]``, ``rows[i]``): a shard as the
+        ``shard`` column of ``annotations_all`` names it, a row as its ``shard_row``; zeros for a null one.
+
+        For a few rows of a big store (``annotate.quality``'s distinct strategies): no key index is
+        built; only the row groups holding the rows are read, each as one checked sidecar block (or
+        decoded from the Parquet where the shard has no usable sidecar).
+        """
+        out = np.zeros((len(rows), self.embedding_dim), dtype=np.float32)
+        if not len(rows):
+            return out
+        by_file = {s.file: s for s in self.shards}
+        shard_arr, row_arr = np.asarray(shards, dtype=object), np.asarray(rows, dtype=np.int64)
+        for file in sorted(set(shard_arr.tolist())):
+            shard = by_file.get(file)
+            if shard is None:
+                raise StoreError(f"embeddings_at: {file} is not a shard of store {self.root}")
+            want = np.flatnonzero(shard_arr == file)
+            md = pq.ParquetFile(shard.path).metadata
+            starts = np.cumsum([0] + [md.row_group(g).num_rows for g in range(md.num_row_groups)])
+            groups = np.searchsorted(starts, row_arr[want], side="right") - 1
+            for g in np.unique(groups):
+                start, n = int(starts[g]), int(starts[g + 1] - starts[g])
+                block = np.zeros((n, self.embedding_dim), dtype=np.float32)
+                fill_piece(block, Piece(shard.path, int(g), start, 0, n, None, shard.sidecar), sidecar.COLUMN,
+                           self._sidecar_failed)
+                pick = want[groups == g]
+                out[pick] = block[row_arr[pick] - start]
+        return out
 
     # -- lookups -----------------------------------------------------------------------------------
     def lookup(self, keys: Sequence[str], columns: Sequence[str] | None = None, missing: str = "error",

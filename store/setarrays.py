@@ -78,6 +78,23 @@ def read_threads() -> int:
     return max(1, min(len(os.sched_getaffinity(0)), 8))
 
 
+def fill_piece(dest: np.ndarray, p: Piece, column: str, report: Callable[[str], None]) -> None:
+    """Fill ``dest`` with a piece's values of ``column``: embeddings from its checked sidecar block when
+    it has one (``report`` is told when that fails), else decoded from the Parquet row group."""
+    if column == sidecar.COLUMN and p.sidecar is not None:
+        try:
+            if p.mask is None:
+                sidecar.read_rows(p.sidecar, p.start, dest)
+            else:
+                whole = np.empty((len(p.mask), dest.shape[1]), dtype=dest.dtype)
+                sidecar.read_rows(p.sidecar, p.start, whole)
+                dest[...] = whole[p.mask]
+            return
+        except (OSError, sidecar.SidecarError) as exc:
+            report(f"{p.sidecar.name}: {exc}; decoded {p.path.name} instead (same values, slower)")
+    fill(dest, SetArrays._read(p, column), p.mask)
+
+
 class SetArrays:
     """One annotation set's rows in numpy, in load order (manifest order, then row order)."""
 
@@ -153,19 +170,7 @@ class SetArrays:
 
     def _load_piece(self, out: np.ndarray, p: Piece, column: str) -> None:
         """Fill the piece's slice of ``out``: embeddings from the sidecar when it has one, else Parquet."""
-        dest = out[p.offset:p.offset + p.rows]
-        if column == sidecar.COLUMN and p.sidecar is not None:
-            try:
-                if p.mask is None:
-                    sidecar.read_rows(p.sidecar, p.start, dest)
-                else:
-                    whole = np.empty((len(p.mask), dest.shape[1]), dtype=dest.dtype)
-                    sidecar.read_rows(p.sidecar, p.start, whole)
-                    dest[...] = whole[p.mask]
-                return
-            except (OSError, sidecar.SidecarError) as exc:
-                self.report(f"{p.sidecar.name}: {exc}; decoded {p.path.name} instead (same values, slower)")
-        fill(dest, self._read(p, column), p.mask)
+        fill_piece(out[p.offset:p.offset + p.rows], p, column, self.report)
 
     def _load(self, out: np.ndarray, column: str) -> None:
         """Fill ``out`` (rows of this set, load order) with a stored column, row groups in parallel."""

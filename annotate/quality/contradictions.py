@@ -38,7 +38,7 @@ class Contradictions:
 
     commanded: int  # frames with a valid command
     categories: dict[str, dict[str, Any]]
-    frames: pa.Table  # key, category, command, verdict, options, cues, strategy_text
+    frames: pa.Table  # key, category, command, verdict, options, cues
     mixed: int = 0
     examples: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
@@ -46,13 +46,12 @@ class Contradictions:
         out = {"commanded": self.commanded, "categories": self.categories, "mixed": self.mixed,
                "count": self.frames.num_rows, "examples": self.examples}
         if keys:
-            out["frames"] = self.frames.drop_columns(["strategy_text"]).to_pylist()
+            out["frames"] = self.frames.to_pylist()
         return out
 
 
 _FRAMES_SCHEMA = pa.schema([("key", pa.string()), ("category", pa.string()), ("command", pa.string()),
-                            ("verdict", pa.string()), ("options", pa.list_(pa.string())), ("cues", pa.string()),
-                            ("strategy_text", pa.string())])
+                            ("verdict", pa.string()), ("options", pa.list_(pa.string())), ("cues", pa.string())])
 
 
 def contradictions(st: Store, rows_table: str, set_id: str) -> Contradictions:
@@ -96,7 +95,7 @@ def contradictions(st: Store, rows_table: str, set_id: str) -> Contradictions:
             match = " AND ".join(f"r.{c} IS NOT DISTINCT FROM b.{c}" for c in CATEGORIES)
             frames = st.sql(
                 f"SELECT r.key, b.category, CASE b.category {' '.join(f'WHEN {c!r} THEN r.{c}' for c in CATEGORIES)} END "
-                f"AS command, b.verdict, b.options, b.cues, r.strategy_text FROM {rows_table} AS r "
+                f"AS command, b.verdict, b.options, b.cues FROM {rows_table} AS r "
                 f"JOIN _realad_contradicting AS b ON r.text_id = b.text_id AND {match} "
                 f"WHERE r.annotation_set = $s AND r.command_valid ORDER BY r.key, b.category", p).cast(_FRAMES_SCHEMA)
         finally:
@@ -106,6 +105,13 @@ def contradictions(st: Store, rows_table: str, set_id: str) -> Contradictions:
         of_cat = frames.filter(pc.equal(frames.column("category"), cat))
         if of_cat.num_rows:
             examples[cat] = of_cat.slice(0, EXAMPLES).to_pylist()
+    shown = sorted({e["key"] for exs in examples.values() for e in exs})
+    if shown:  # the strategy of each example, read for these few keys only
+        text = dict(zip(*st.sql(f"SELECT key, strategy_text FROM {rows_table} WHERE annotation_set = $s "
+                                "AND list_contains($k, key)", {**p, "k": shown}).to_pydict().values()))
+        for exs in examples.values():
+            for e in exs:
+                e["strategy_text"] = text.get(e["key"])
     return Contradictions(commanded, stats, frames, mixed, examples)
 
 

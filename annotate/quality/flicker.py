@@ -15,17 +15,19 @@ Per category, over the set's ordered frames:
   ``reference_aba_rate``; with a reference), so a user sees whether the VLM is jumpier than the
   ego was; ``ratio``: the set's change rate over the reference's.
 
-Flagged frames: the middle frame of every A -> B -> A, by key and category. One window query over
-the rows table (:mod:`annotate.quality.rows`).
+Flagged frames: the middle frame of every A -> B -> A, by key and category, in scene and time order. One scan of the rows
+table (:mod:`annotate.quality.rows`), ordered and compared in numpy.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from schemas import CATEGORIES
+from schemas import CATEGORIES, OPTIONS
 from store import Store
 
 
@@ -46,48 +48,75 @@ class Flicker:
         return out
 
 
-def _rates(col: str) -> str:
-    """SQL aggregates of one option column with its lag/lead columns ``{col}_p`` / ``{col}_n``."""
-    return (f"count(*) FILTER (WHERE {col} IS NOT NULL AND {col}_p IS NOT NULL) AS {col}_pairs, "
-            f"count(*) FILTER (WHERE {col} <> {col}_p) AS {col}_changes, "
-            f"count(*) FILTER (WHERE {col} IS NOT NULL AND {col}_p IS NOT NULL AND {col}_n IS NOT NULL) AS {col}_triples, "
-            f"count(*) FILTER (WHERE {col}_p = {col}_n AND {col} <> {col}_p) AS {col}_aba")
+def _codes(col: str) -> str:
+    """SQL: a category column as its option index (``schemas.OPTIONS`` order), -1 where null."""
+    cat = col.removeprefix("ref_")
+    return f"coalesce(list_position({list(OPTIONS[cat])!r}, {col}) - 1, -1)::TINYINT AS {col}"
 
 
 def flicker(st: Store, rows_table: str, set_id: str, *, reference: bool = False) -> Flicker:
-    """The flicker of ``set_id``; ``reference``: the rows table has ``ref_<category>`` columns to compare."""
+    """The flicker of ``set_id``; ``reference``: the rows table has ``ref_<category>`` columns to compare.
+
+    One scan of the rows table (options as small integers); the time order and the comparisons of
+    consecutive frames are numpy over the scan (a sort by scene and time, then vectorised compares).
+    """
     cols = list(CATEGORIES) + ([f"ref_{c}" for c in CATEGORIES] if reference else [])
-    lags = ", ".join(f"{c}, lag({c}) OVER w AS {c}_p, lead({c}) OVER w AS {c}_n" for c in cols)
-    seq = (f"SELECT key, scene, {lags} FROM {rows_table} WHERE annotation_set = $s AND scene IS NOT NULL "
-           "AND ord IS NOT NULL WINDOW w AS (PARTITION BY scene ORDER BY ord, key)")
-    p = {"s": set_id}
-    st.sql(f"CREATE OR REPLACE TEMP TABLE _realad_flicker AS {seq}", p)
-    try:
-        agg = st.sql("SELECT count(*) AS n, count(DISTINCT scene) AS scenes, "
-                     + ", ".join(_rates(c) for c in cols) + " FROM _realad_flicker").to_pylist()[0]
-        flips = " UNION ALL ".join(
-            f"SELECT key, '{c}' AS category, {c}_p AS before, {c} AS option, {c}_n AS after, {i} AS o "
-            f"FROM _realad_flicker WHERE {c}_p = {c}_n AND {c} <> {c}_p" for i, c in enumerate(CATEGORIES))
-        frames = st.sql(f"SELECT key, category, before, option, after FROM ({flips}) ORDER BY key, o")
-    finally:
-        st.sql("DROP TABLE IF EXISTS _realad_flicker")
+    t = st.sql(f"SELECT hash(scene) AS scene, ord, key, {', '.join(_codes(c) for c in cols)} FROM {rows_table} "
+               "WHERE annotation_set = $s AND scene IS NOT NULL AND ord IS NOT NULL", {"s": set_id})
+    n = t.num_rows
+    scene = t.column("scene").to_numpy()
+    ord_ = t.column("ord").to_numpy()
+    keys = t.column("key").combine_chunks()
+    order = np.lexsort((ord_, scene))  # by scene, then time
+    sc, od = scene[order], ord_[order]
+    if n > 1 and ((sc[1:] == sc[:-1]) & (od[1:] == od[:-1])).any():  # equal times in a scene: by key too
+        ranks = pc.rank(keys, sort_keys="ascending", tiebreaker="first").to_numpy()
+        order = np.lexsort((ranks, ord_, scene))
+        sc = scene[order]
+    same = sc[1:] == sc[:-1]  # (i, i+1) in one scene
+    same3 = same[1:] & same[:-1]  # (i, i+1, i+2) in one scene
 
     def rate(a: int, b: int) -> float | None:
         return a / b if b else None
 
+    figures: dict[str, dict[str, int]] = {}
+    flips: list[tuple[np.ndarray, pa.Table]] = []  # per category: sorted positions and frames of A -> B -> A
+    for col in cols:
+        a = t.column(col).to_numpy()[order].astype(np.int16)
+        ok = a >= 0
+        pairs = same & ok[1:] & ok[:-1]
+        triples = same3 & ok[:-2] & ok[1:-1] & ok[2:]
+        aba = triples & (a[:-2] == a[2:]) & (a[1:-1] != a[:-2])
+        figures[col] = {"pairs": int(pairs.sum()), "changes": int((pairs & (a[1:] != a[:-1])).sum()),
+                        "triples": int(triples.sum()), "aba": int(aba.sum())}
+        if col in CATEGORIES and aba.any():
+            mid = np.flatnonzero(aba) + 1
+            names = pa.array(OPTIONS[col])
+            flips.append((mid, pa.table({
+                "key": keys.take(pa.array(order[mid])), "category": pa.array(np.full(len(mid), col)),
+                "before": names.take(pa.array(a[mid - 1])), "option": names.take(pa.array(a[mid])),
+                "after": names.take(pa.array(a[mid + 1]))}, schema=_FRAMES_SCHEMA)))
     out: dict[str, dict[str, Any]] = {}
     for c in CATEGORIES:
-        fig = {"pairs": agg[f"{c}_pairs"], "changes": agg[f"{c}_changes"], "triples": agg[f"{c}_triples"],
-               "aba": agg[f"{c}_aba"], "change_rate": rate(agg[f"{c}_changes"], agg[f"{c}_pairs"]),
-               "aba_rate": rate(agg[f"{c}_aba"], agg[f"{c}_triples"])}
+        f = figures[c]
+        fig = {**f, "change_rate": rate(f["changes"], f["pairs"]), "aba_rate": rate(f["aba"], f["triples"])}
         if reference:
-            r = f"ref_{c}"
-            fig.update(reference_pairs=agg[f"{r}_pairs"], reference_change_rate=rate(agg[f"{r}_changes"], agg[f"{r}_pairs"]),
-                       reference_aba_rate=rate(agg[f"{r}_aba"], agg[f"{r}_triples"]))
+            r = figures[f"ref_{c}"]
+            fig.update(reference_pairs=r["pairs"], reference_change_rate=rate(r["changes"], r["pairs"]),
+                       reference_aba_rate=rate(r["aba"], r["triples"]))
             ref_rate = fig["reference_change_rate"]
             fig["ratio"] = fig["change_rate"] / ref_rate if ref_rate and fig["change_rate"] is not None else None
         out[c] = fig
-    return Flicker(int(agg["n"]), int(agg["scenes"]), out, frames)
+    frames = _FRAMES_SCHEMA.empty_table()
+    if flips:  # in scene and time order, categories in canonical order
+        pos = np.concatenate([m for m, _ in flips])
+        rank = np.concatenate([np.full(len(m), i) for i, (m, _) in enumerate(flips)])
+        frames = pa.concat_tables([f for _, f in flips]).take(pa.array(np.lexsort((rank, pos))))
+    return Flicker(n, len(np.unique(scene)), out, frames)
+
+
+_FRAMES_SCHEMA = pa.schema([("key", pa.string()), ("category", pa.string()), ("before", pa.string()),
+                            ("option", pa.string()), ("after", pa.string())])
 
 
 __all__ = ["Flicker", "flicker"]

@@ -130,12 +130,13 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
     try:
         texts = st.sql(f"""
             WITH d AS (SELECT text_id, any_value(strategy_text) AS t, count(*) AS n, min(key) AS k,
-                              bool_or(strategy_valid) AS valid
+                              bool_or(strategy_valid) AS valid, arg_min(shard, key) AS shard,
+                              arg_min(shard_row, key) AS shard_row
                        FROM {rows_table} WHERE annotation_set = $s GROUP BY text_id),
                  b AS (SELECT *, {body} AS body FROM d),
                  c AS (SELECT *, trim(regexp_replace(body, '[^a-z0-9'' ]+', ' ', 'g')) AS clean FROM b),
                  w AS (SELECT *, CASE WHEN clean = '' THEN [] ELSE string_split_regex(clean, '\\s+') END AS w FROM c)
-            SELECT text_id, t, n, k, valid, len(w) AS words,
+            SELECT text_id, t, n, k, valid, shard, shard_row, len(w) AS words,
                    t IS NULL OR NOT regexp_matches(body, '[a-z]{{2}}') AS empty,
                    trim(body, ' .…!?"''`*-_:()[]<>') IN ({placeholders}) OR regexp_full_match(body, '[\\[<(].{{0,40}}[\\]>)]')
                        AS placeholder,
@@ -183,11 +184,12 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
     valid = texts.column("valid").to_numpy(zero_copy_only=False).astype(bool) & has_words
     if embeddings and valid.sum() >= 2:
         idx = np.flatnonzero(valid)
-        got = st.lookup(k_col.take(pa.array(idx)).to_pylist(), columns=["strategy_embedding"], annotation_set=set_id,
-                        missing="mask")
-        ok = got["present"] & (np.abs(got["strategy_embedding"]).sum(axis=1) > 0)
+        take = pa.array(idx)
+        emb = st.embeddings_at(texts.column("shard").take(take).to_pylist(),
+                               texts.column("shard_row").take(take).to_numpy())  # one row per distinct text
+        ok = np.abs(emb).sum(axis=1) > 0
         idx = idx[ok]
-        found = near_duplicates(got["strategy_embedding"][ok])
+        found = near_duplicates(emb[ok])
         near[idx[found.has]] = True
         method = found.method
         best = np.argsort(-found.similarity, kind="stable")[:EXAMPLES]

@@ -13,8 +13,9 @@ Columns (:data:`ROW_COLUMNS`): ``annotation_set``, ``key``, ``source``, ``strate
 ``ord`` (the frame's place in time: nuScenes ``meta.scene_token`` and ``meta.timestamp``,
 Bench2Drive ``meta.clip`` and ``meta.frame_idx``; null for sources without an order),
 ``strategy_finish`` / ``command_finish`` (the last attempt's finish reason: ``stop``, ``length``
-or null where the backend did not say) and ``strategy_cut`` (attempts of the strategy that
-``max_new_tokens`` cut).
+or null where the backend did not say), ``strategy_cut`` (attempts of the strategy that
+``max_new_tokens`` cut) and ``shard`` / ``shard_row`` (where the row is stored: what
+:meth:`store.Store.embeddings_at` reads a few rows' embeddings by).
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ _COUNTER = itertools.count()
 
 ROW_COLUMNS: tuple[str, ...] = ("annotation_set", "key", "source", "strategy_text", "text_id", "strategy_valid",
                                 "command_valid", *CATEGORIES, "scene", "ord", "strategy_finish", "command_finish",
-                                "strategy_cut")
+                                "strategy_cut", "shard", "shard_row")
 
 
 def _has_columns(st: Store, *names: str) -> bool:
@@ -62,8 +63,9 @@ class QualityRows:
     def __init__(self, st: Store, ids: Sequence[str], *, extra: str = "", joins: str = "") -> None:
         self.st, self.ids = st, list(ids)
         self.table = f"_realad_quality_rows_{next(_COUNTER)}"
-        st.sql(f"CREATE OR REPLACE TEMP TABLE {self.table} AS SELECT {row_select(st)}{', ' + extra if extra else ''} "
-               f"FROM annotations AS a {joins} WHERE list_contains($ids, a.annotation_set)", {"ids": self.ids})
+        st.sql(f"CREATE OR REPLACE TEMP TABLE {self.table} AS SELECT {row_select(st)}, a.shard, a.shard_row"
+               f"{', ' + extra if extra else ''} FROM annotations_all AS a {joins} "
+               "WHERE NOT a.shadowed AND list_contains($ids, a.annotation_set)", {"ids": self.ids})
 
     def close(self) -> None:
         self.st.sql(f"DROP TABLE IF EXISTS {self.table}")

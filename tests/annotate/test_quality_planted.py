@@ -14,7 +14,7 @@ def planted(tmp_path_factory):
     ref = compute_reference(root, "nuscenes", version="v1.0-mini")
     report = quality(store, reference=ref, dataset_root=root, source="nuscenes")
     (s,) = report.to_dict()["sets"]
-    return s, keys
+    return s["quality"], keys
 
 
 def test_health_flags_exactly_the_planted_rows(planted):
