@@ -1,6 +1,6 @@
 """A store with planted defects for the quality tests (tests/annotate/test_quality_*.py).
 
-A real nuScenes layout (:func:`annotate.sources.nuscenes_layout.write_nuscenes_layout`: one car
+A real nuScenes layout (:func:`annotate.demo.nuscenes_layout.write_nuscenes_layout`: one car
 15 m ahead in every sample) of 3 scenes x 8 frames, annotated by hand: every frame says "a car
 drives ahead ..., so keep the lane and maintain the current speed" with the commands that say the
 same, except the planted ones (:data:`PLANTED`, by frame index in scene order). Embeddings are a
@@ -59,8 +59,8 @@ def _embedding(text: str) -> np.ndarray:
 
 def write_dataset(root: Path) -> list[dict]:
     """The nuScenes layout; returns its frames (key, meta) in scene order."""
+    from annotate.demo.nuscenes_layout import write_nuscenes_layout
     from annotate.sources import open_source
-    from annotate.sources.nuscenes_layout import write_nuscenes_layout
 
     images = [[Image.new("RGB", (64, 36), (90 + 5 * i, 90, 90)) for i in range(8)] for _ in range(3)]
     write_nuscenes_layout(root, images, version="v1.0-mini", sweeps_per_interval=0, extra_channels=())

@@ -6,7 +6,7 @@ import json
 from collections import Counter
 
 from annotate.demo import scenes
-from annotate.demo.command import GROUND_TRUTH_FILE, write_demo_dataset
+from annotate.demo.run import GROUND_TRUTH_FILE, write_demo_dataset
 from annotate.quality.grounding import detection_class, nuscenes_boxes
 
 
