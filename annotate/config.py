@@ -19,6 +19,7 @@ from typing import ClassVar
 import prompts as prompt_registry
 from annotate.backends import BackendError, options_class
 from annotate.images import DEFAULT_MAX_IMAGE_PIXELS
+from schemas import IMAGE_POLICIES
 from schemas.errors import RealadError
 from schemas.fields import check_types
 
@@ -114,6 +115,8 @@ class AnnotateConfig:
         progress: Show the progress bar (--quiet: none).
         trust_remote_code: Allow the model's own hub code to run (minicpm-v2.5, qwen-vl-chat).
         run_id: The run's id (default: a new one, UTC time and a random suffix).
+        image_policy: What image the VLM is sent: frame (the frame) | blank (a mid-grey image of the
+            frame's size: the blind baseline, its own annotation set; docs/quality.md).
         max_image_pixels: Largest image size (width x height, as its header declares) decoded; a
             larger one is the frame's error (decompression bombs).
         executor: Where the model runs: local (this process) | ray (a pool of Ray workers; the store
@@ -147,6 +150,7 @@ class AnnotateConfig:
     trust_remote_code: bool = False
     run_id: str | None = None
     max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+    image_policy: str = "frame"
     executor: str = "local"
     executor_options: dict = field(default_factory=dict)
 
@@ -182,6 +186,8 @@ class AnnotateConfig:
             raise AnnotateError(f"--limit must be >= 0, got {self.limit}")
         if self.max_image_pixels < 1:
             raise AnnotateError(f"--max-image-pixels must be >= 1, got {self.max_image_pixels}")
+        if self.image_policy not in IMAGE_POLICIES:
+            raise AnnotateError(f"--image-policy must be one of {', '.join(IMAGE_POLICIES)}, got {self.image_policy!r}")
         if self.part is not None:
             self.part = check_part(self.part)
         if self.executor not in EXECUTORS:

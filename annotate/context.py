@@ -46,7 +46,8 @@ def identity_columns(cfg: AnnotateConfig, pr: Prompts, encoder_id: str, model_id
     return schemas.set_identity(
         model_id=model_id, model_key=model_key, backend=cfg.backend, command_mode=cfg.command_mode,
         strategy_prompt_id=pr.strategy.id, strategy_prompt_sha256=pr.strategy.sha256,
-        command_prompt_id=pr.command.id, command_prompt_sha256=pr.command.sha256, encoder_id=encoder_id)
+        command_prompt_id=pr.command.id, command_prompt_sha256=pr.command.sha256, encoder_id=encoder_id,
+        image_policy=cfg.image_policy)
 
 
 def set_identity_for(cfg: AnnotateConfig, encoder_id: str, backend=None) -> dict[str, str]:

@@ -16,7 +16,8 @@ answer is judged at once (:mod:`annotate.parse`); an invalid one queues the task
 (seeded, :func:`annotate.context.derive_seed`), so a regeneration or a slow request delays only its
 own frame. New frames enter as others finish, at most ``window`` frames at a time (2 x lanes x
 batch), so memory stays bounded whatever the dataset's size; their images are decoded (and
-prepared by the backend, e.g. JPEG-encoded once) in threads ahead of use
+prepared by the backend, e.g. JPEG-encoded once; a mid-grey image of their size under
+``--image-policy blank``) in threads ahead of use
 (:func:`annotate.images.prefetch`, which bounds what decoding holds). Finished rows are
 embedded by the text encoder in batches in a thread (:meth:`_Scheduler._embed_due`) and come out
 in completion order; with several lanes, admission also pauses while 4 batches of finished rows
@@ -44,9 +45,10 @@ from typing import Any
 import schemas
 from annotate import parse
 from annotate.backends import BackendUnavailable, GenRequest
+from annotate.backends.answer import finish_reason
 from annotate.config import AnnotateError
 from annotate.context import WorkContext, derive_seed
-from annotate.images import LoadedImage, prefetch
+from annotate.images import LoadedImage, blank_like, prefetch
 
 KINDS = ("strategy", "command")
 #: Seconds a finished row waits for companions before it is embedded anyway.
@@ -60,6 +62,7 @@ class _Task:
     kind: str  # "strategy" | "command"
     raw: list[str] = field(default_factory=list)
     seeds: list[int | None] = field(default_factory=list)
+    finish: list[str | None] = field(default_factory=list)  # why each attempt ended (annotate.backends.answer)
     result: Any = None
     error: str | None = None
     done: bool = False
@@ -115,11 +118,13 @@ class _Scheduler:
                 listed.append(f)
                 yield [f.image_path]
 
+        blank = self.ctx.cfg.image_policy == "blank"
+
         def prepare(li: LoadedImage, path: str) -> tuple[LoadedImage, Any]:
             if li.image is None:
                 return li, None
-            try:
-                return li, backend.prepare_image(li.image)
+            try:  # the blind baseline: the frame's size, none of its content
+                return li, backend.prepare_image(blank_like(li.image) if blank else li.image)
             except Exception as exc:  # noqa: BLE001 - a frame the backend cannot take is that frame's error
                 return LoadedImage(None, f"cannot prepare image {path}: {type(exc).__name__}: {exc}"), None
 
@@ -187,8 +192,9 @@ class _Scheduler:
                 task.error = f"backend error on attempt {attempt}: {type(out).__name__}: {out}"
                 task.done = True  # a failing call is not retried with sampling: the error is the record
             else:
-                task.raw.append(out)
+                task.raw.append(str(out))
                 task.seeds.append(seed)
+                task.finish.append(finish_reason(out))
                 task.result = self.spec[task.kind][1](out)
                 if task.result.ok or attempt >= self.max_attempts:
                     task.done = True
@@ -300,7 +306,8 @@ def frame_row(base: dict, frame, strat: _Task | None, cmd: _Task | None, error: 
                error=error, created_at=_dt.datetime.now(_dt.timezone.utc))
     if strat is not None:
         res = strat.result
-        row.update(strategy_raw=strat.raw, strategy_seeds=strat.seeds, strategy_attempts=len(strat.raw),
+        row.update(strategy_raw=strat.raw, strategy_seeds=strat.seeds, strategy_finish=strat.finish,
+                   strategy_attempts=len(strat.raw),
                    strategy_valid=bool(res is not None and res.ok))
         if res is not None and res.ok:
             row["strategy_text"] = res.text
@@ -310,7 +317,8 @@ def frame_row(base: dict, frame, strat: _Task | None, cmd: _Task | None, error: 
     if cmd is not None:
         res = cmd.result
         ok = bool(res is not None and res.ok)
-        row.update(command_raw=cmd.raw, command_seeds=cmd.seeds, command_attempts=len(cmd.raw), command_valid=ok)
+        row.update(command_raw=cmd.raw, command_seeds=cmd.seeds, command_finish=cmd.finish, command_attempts=len(cmd.raw),
+                   command_valid=ok)
         if ok:
             row.update({cat: res.choices[cat] for cat in schemas.CATEGORIES})
             row["command_onehot"] = res.onehot

@@ -26,7 +26,8 @@ ANNOTATE_FIELDS = {
     "prompt_dir": "prompt_dirs", "encoder": "encoder", "max_attempts": "max_attempts", "seed": "seed",
     "batch_size": "batch_size", "limit": "limit", "part": "part", "frames_per_shard": "frames_per_shard",
     "resume": "resume", "retry_errors": "retry_errors", "skip_bad": "skip_bad", "image_workers": "image_workers",
-    "max_image_pixels": "max_image_pixels", "trust_remote_code": "trust_remote_code", "executor": "executor",
+    "max_image_pixels": "max_image_pixels", "image_policy": "image_policy", "trust_remote_code": "trust_remote_code",
+    "executor": "executor",
     "version": "source_options.version", "split": "source_options.split", "read_anno": "source_options.read_anno",
     **{name: f"backend_options.{name}" for name in
        ("device", "dtype", "attn_implementation", "max_pixels", "max_new_tokens", "temperature", "top_p")},
@@ -147,6 +148,7 @@ def annotate_cmd(
     top_p: float = option(_B, "top_p", "--top-p"),
     image_workers: int = option(_C, "image_workers", "--image-workers"),
     max_image_pixels: int = option(_C, "max_image_pixels", "--max-image-pixels"),
+    image_policy: str = option(_C, "image_policy", "--image-policy"),
     trust_remote_code: bool = option(_C, "trust_remote_code", "--trust-remote-code"),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 if any frame stayed invalid or had a data error."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),

@@ -86,11 +86,23 @@ def register(app: typer.Typer) -> None:
         store: str = typer.Argument(..., help="Store folder."),
         as_json: bool = typer.Option(False, "--json", help="Print the statistics as JSON."),
         top: int = typer.Option(10, "--top", help="How many of the most frequent failures to list."),
+        with_health: bool = typer.Option(True, "--health/--no-health", help="Add each set's strategy health "
+                                         "(empty, placeholder, looping, cut, collapsed strategies: docs/quality.md; "
+                                         "one more pass over the store)."),
         skip_bad: bool = SKIP_BAD,
     ) -> None:
-        """Rows, keys, annotation sets, validity rates, attempts, command distribution, failures, shards."""
+        """Rows, keys, annotation sets, validity rates, attempts, command distribution, failures, shards,
+        and the strategies' health."""
         with cli_errors():
-            stats = store_stats(open_for_command(store, skip_bad), top=top)
+            st = open_for_command(store, skip_bad)
+            stats = store_stats(st, top=top)
+            if with_health:
+                from annotate.quality import health_by_set
+
+                found = health_by_set(st)
+                for a in stats["annotation_sets"]:
+                    if a["id"] in found:
+                        a["health"] = found[a["id"]].to_dict(keys=as_json)
             typer.echo(json.dumps(stats, indent=1) if as_json else _format_stats(stats))
 
     @app.command("export")
@@ -195,7 +207,8 @@ def _show_row(r: dict[str, Any], origin: dict[str, Any] | None = None,
     state = "shadowed by a newer row" if r["shadowed"] else "current"
     lines = [
         f"== annotation set {r['annotation_set']} ({state})",
-        f"   model {r['model_id']} via {r['backend']}, command mode {r['command_mode']}, encoder {r['encoder_id']}",
+        f"   model {r['model_id']} via {r['backend']}, command mode {r['command_mode']}, encoder {r['encoder_id']}, "
+        f"image {r.get('image_policy') or 'frame'}",
         f"   prompts: strategy {r['strategy_prompt_id']} ({r['strategy_prompt_sha256'][:12]}), "
         f"command {r['command_prompt_id']} ({r['command_prompt_sha256'][:12]})",
         f"   run {r['run_id']}, created {plain(r['created_at'])}, {r['shard']} row {r['shard_row']}",
@@ -213,8 +226,8 @@ def _show_row(r: dict[str, Any], origin: dict[str, Any] | None = None,
     lines.append(_indent(r["strategy_text"], "   text: ") if r["strategy_text"] else "   text: (none)")
     if r["strategy_error"]:
         lines.append(f"   error: {r['strategy_error']}")
-    for i, (raw, seed) in enumerate(zip(r["strategy_raw"], r["strategy_seeds"] or []), 1):
-        lines += [f"   attempt {i} ({_seed_text(seed)}):", _indent(raw)]
+    for i, (raw, seed, end) in enumerate(_attempts(r, "strategy"), 1):
+        lines += [f"   attempt {i} ({_seed_text(seed)}{end}):", _indent(raw)]
     lines.append(f"-- command: {'valid' if r['command_valid'] else 'INVALID'}, {r['command_attempts']} attempt(s)")
     lines.append("   " + ", ".join(f"{c}={r[c]}" for c in CATEGORIES))
     if r["command_onehot"] is not None:
@@ -223,9 +236,17 @@ def _show_row(r: dict[str, Any], origin: dict[str, Any] | None = None,
         lines.append("   probs " + ", ".join(f"{p:.3f}" for p in r["command_probs"]))
     if r["command_error"]:
         lines.append(f"   error: {r['command_error']}")
-    for i, (raw, seed) in enumerate(zip(r["command_raw"], r["command_seeds"] or []), 1):
-        lines += [f"   attempt {i} ({_seed_text(seed)}):", _indent(raw)]
+    for i, (raw, seed, end) in enumerate(_attempts(r, "command"), 1):
+        lines += [f"   attempt {i} ({_seed_text(seed)}{end}):", _indent(raw)]
     return "\n".join(lines) + "\n"
+
+
+def _attempts(r: dict[str, Any], kind: str) -> list[tuple[str, Any, str]]:
+    """(raw answer, seed, ", ended: <finish reason>" or "") of each attempt of a row."""
+    raws, seeds = r[f"{kind}_raw"], r[f"{kind}_seeds"] or []
+    ends = r.get(f"{kind}_finish") or []
+    return [(raw, seed, f", ended: {ends[i]}" if i < len(ends) and ends[i] else "")
+            for i, (raw, seed) in enumerate(zip(raws, seeds))]
 
 
 def _format_stats(s: dict[str, Any]) -> str:
@@ -238,8 +259,10 @@ def _format_stats(s: dict[str, Any]) -> str:
     for item in s["skipped"]:
         lines.append(f"skipped: {item}")
     for a in s["annotation_sets"]:
+        policy = a.get("image_policy") or "frame"
         lines += ["", f"annotation set {a['id']}: model {a.get('model_id')} ({a.get('backend')}), mode {a.get('command_mode')}, "
-                      f"prompts {a.get('strategy_prompt_id')} / {a.get('command_prompt_id')}",
+                      f"prompts {a.get('strategy_prompt_id')} / {a.get('command_prompt_id')}"
+                      + (f", image {policy} (the blind baseline)" if policy != "frame" else ""),
                   f"  {a['rows']} current rows; valid: strategy {pct(a['strategy_valid'])}, command {pct(a['command_valid'])}, "
                   f"both {pct(a['both_valid'])}; first try: strategy {pct(a['strategy_first_try'])}, "
                   f"command {pct(a['command_first_try'])}; frames with errors: {a['errors']}"]
@@ -253,4 +276,11 @@ def _format_stats(s: dict[str, Any]) -> str:
         if a["failures"]:
             lines.append("  most frequent failures:")
             lines += [f"    {f['count']:>6}  {f['kind']}: {f['message']}" for f in a["failures"]]
+        h = a.get("health")
+        if h:
+            c, t = h["collapse"], h["truncated"]
+            lines.append(f"  strategy health: empty {h['empty']['count']}, placeholder {h['placeholder']['count']}, "
+                         f"prompt copies {h['prompt_copy']['count']}, loops {h['loops']['count']}, cut by max_new_tokens "
+                         f"{t['final']}; {c['distinct']} distinct strategies, the 10 most common cover "
+                         f"{pct(c['top10_share'])}, near-duplicates {pct(c['near_duplicate_share'])} (docs/quality.md)")
     return "\n".join(lines)

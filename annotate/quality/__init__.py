@@ -64,5 +64,22 @@ def quality(store: str | os.PathLike | Any, set_id: str | None = None, *, sectio
     return evaluate(store, reference, set_id, sections=secs, boxes=boxes, embeddings=embeddings)
 
 
+def health_by_set(store: Any, *, embeddings: bool = True) -> dict[str, Any]:
+    """The strategy health (:class:`~annotate.quality.health.Health`) of every set of an open store, from
+    one pass over it: what ``realad stats`` adds to its figures."""
+    from contextlib import closing
+
+    from annotate.quality.health import health
+    from annotate.quality.rows import QualityRows
+    from annotate.quality.sections import prompt_text
+
+    infos = {s["id"]: s for s in store.annotation_sets()}
+    if not infos:
+        return {}
+    with closing(QualityRows(store, list(infos))) as rows:
+        return {sid: health(store, rows.table, sid, prompt=prompt_text(info), embeddings=embeddings)
+                for sid, info in infos.items()}
+
+
 __all__ = ["ALL_SECTIONS", "NO_REFERENCE_SECTIONS", "QualityError", "SECTIONS", "SetQuality", "blind_pairs",
-           "blind_text", "check_sections", "quality", "set_quality", "set_text"]
+           "blind_text", "check_sections", "health_by_set", "quality", "set_quality", "set_text"]

@@ -155,7 +155,7 @@ def _short(text: str | None, width: int = 160) -> str:
     return text if len(text) <= width else text[:width - 3] + "..."
 
 
-def _prompt_text(info: dict[str, Any]) -> str | None:
+def prompt_text(info: dict[str, Any]) -> str | None:
     """The set's strategy prompt, when the registry holds the very text (same sha256)."""
     import prompts
 
@@ -171,7 +171,7 @@ def set_quality(st: Store, rows_table: str, set_id: str, info: dict[str, Any], s
     """The asked ``sections`` of one set, from a rows table (``realad eval`` passes the one it joined)."""
     q = SetQuality(set_id, info)
     if "health" in sections:
-        q.health = health(st, rows_table, set_id, prompt=_prompt_text(info), embeddings=embeddings)
+        q.health = health(st, rows_table, set_id, prompt=prompt_text(info), embeddings=embeddings)
     if "contradictions" in sections:
         q.contradictions = contradictions(st, rows_table, set_id)
     if "flicker" in sections:
