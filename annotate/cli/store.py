@@ -97,12 +97,9 @@ def register(app: typer.Typer) -> None:
             st = open_for_command(store, skip_bad)
             stats = store_stats(st, top=top)
             if with_health:
-                from annotate.quality import health_by_set
+                from annotate.quality import add_health, health_by_set
 
-                found = health_by_set(st)
-                for a in stats["annotation_sets"]:
-                    if a["id"] in found:
-                        a["health"] = found[a["id"]].to_dict(keys=as_json)
+                add_health(stats, health_by_set(st), keys=False)  # figures and examples; eval --json lists every key
             typer.echo(json.dumps(stats, indent=1) if as_json else _format_stats(stats))
 
     @app.command("export")

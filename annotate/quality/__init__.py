@@ -81,5 +81,15 @@ def health_by_set(store: Any, *, embeddings: bool = True) -> dict[str, Any]:
                 for sid, info in infos.items()}
 
 
+def add_health(stats: dict[str, Any], healths: dict[str, Any], *, keys: bool = False) -> dict[str, Any]:
+    """``stats`` (:func:`store.stats.store_stats`) with each set's ``health`` (``Health.to_dict``: figures,
+    counts and worst examples; every flagged key too with ``keys``) added: the object ``realad stats
+    --json`` prints and ``realad report`` embeds (without keys: a 2M-row store's would not fit a page)."""
+    for a in stats["annotation_sets"]:
+        if healths.get(a["id"]) is not None:
+            a["health"] = healths[a["id"]].to_dict(keys=keys)
+    return stats
+
+
 __all__ = ["ALL_SECTIONS", "NO_REFERENCE_SECTIONS", "QualityError", "SECTIONS", "SetQuality", "blind_pairs",
-           "blind_text", "check_sections", "health_by_set", "quality", "set_quality", "set_text"]
+           "add_health", "blind_text", "check_sections", "health_by_set", "quality", "set_quality", "set_text"]

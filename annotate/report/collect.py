@@ -33,6 +33,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from annotate.evaluate import EvalError, EvalReport, check_reference, compare_sets, evaluate, stored_reference
+from annotate.quality import SECTIONS, add_health
 from annotate.report.data import DEFAULT_PAIRS, DEFAULT_SAMPLE, Comparison, ReportData, ReviewPage, SetSection
 from annotate.review import draw_sample
 from schemas import CATEGORIES
@@ -201,18 +202,23 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
     records = dict(run_records(st.root))
     _light_rows(st, chosen)
     notes: list[str] = [f"skipped (unreadable shard): {s}" for s in stats["skipped"]]
-    evaluation = None
-    if reference is not None and chosen:
+    evaluation, quality, blind = None, {}, []
+    if chosen:  # agreement against the reference when one is given; the quality sections always
         only = chosen[0] if len(chosen) == 1 else None
-        evaluation = {s.set_id: s for s in evaluate(st, reference, only, reference_info=reference_info).sets
-                      if s.set_id in chosen}
+        report = evaluate(st, reference, only, reference_info=reference_info,
+                          sections=None if reference is not None else SECTIONS)
+        quality = {s.set_id: s.quality for s in report.sets if s.set_id in chosen}
+        add_health(stats, {sid: q.health for sid, q in quality.items() if q is not None})  # as realad stats
+        blind = [b for b in report.blind if b["set"] in chosen or b["blind_set"] in chosen]
+        if reference is not None:
+            evaluation = {s.set_id: s for s in report.sets if s.set_id in chosen}
     sections, found, gallery_keys = [], {}, {}
     for sid in chosen:
         info = by_id[sid]
         gallery_keys[sid], matching = _gallery_keys(st, sid, sample, seed, where)
         failures = [dict(f, examples=[]) for f in info["failures"]]  # the stats object stays as realad stats gives it
         found[sid] = _failure_keys(st, sid, failures, seed)
-        section = SetSection(info, _runs(st, sid, records), failures, [], matching)
+        section = SetSection(info, _runs(st, sid, records), failures, [], matching, quality=quality.get(sid))
         if evaluation is not None and sid in evaluation:
             one = EvalReport(str(st.root), {}, [evaluation[sid]])
             section.reference = _comparison(one, st, sid, None, pairs, seed)
@@ -228,7 +234,11 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
                 except EvalError as exc:
                     notes.append(f"sets {a} and {b} not compared: {exc}")
     # every row the page shows, fetched at once
+    cards = {s_.stats["id"]: quality_examples(s_.quality) for s_ in sections}
+    blind_keys = {(b["set"], b["blind_set"]): _blind_keys(st, b, pairs, seed) for b in blind}
     wanted = {(sid, k) for sid in chosen for k in gallery_keys[sid]}
+    wanted |= {(sid, k) for sid, exs in cards.items() for _, _, k in exs}
+    wanted |= {(sid, k) for (a, b), keys in blind_keys.items() for sid in (a, b) for k in keys}
     wanted |= {(sid, r["key"]) for sid in chosen for r in found[sid]}
     review_ref = _review_reference(st, reference) if review else None
     drawn = _review_sample(st, review, seed, chosen, review_ref) if review else None
@@ -252,10 +262,55 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
     if st.review_columns is not None:
         for s_ in sections:
             s_.reviewed = _stored_verdicts(st, s_.stats["id"], [r["key"] for r in s_.gallery])
+    for s_ in sections:
+        s_.quality_cards = [(what, why, rows[(s_.stats["id"], k)]) for what, why, k in cards[s_.stats["id"]]
+                            if (s_.stats["id"], k) in rows]
+    for b in blind:
+        b["frames"] = [(rows[(b["set"], k)], rows[(b["blind_set"], k)]) for k in blind_keys[(b["set"], b["blind_set"])]
+                       if (b["set"], k) in rows and (b["blind_set"], k) in rows]
     options = {"sets": chosen, "sample": sample, "seed": seed, "where": where, "pairs": pairs, "top": top,
                "review": review}
     page = _review_page(st, drawn, rows, review_ref, options) if drawn is not None else None
-    return ReportData(stats, sections, pair_list, pair_of, options, reference_info, notes, page)
+    return ReportData(stats, sections, pair_list, pair_of, options, reference_info, notes, page, blind)
+
+
+#: Example cards per flagged kind in a set's "Text quality" section.
+QUALITY_EXAMPLES = 3
+
+
+def quality_examples(q: Any) -> list[tuple[str, str, str]]:
+    """(kind, why, key) of the frames a set's "Text quality" section shows: the worst few of each
+    health reason, contradiction category and hallucinated class."""
+    if q is None:
+        return []
+    out: list[tuple[str, str, str]] = []
+    if q.health is not None:
+        for reason, exs in q.health.examples.items():
+            for e in exs[:QUALITY_EXAMPLES]:
+                extra = (f": {e['ngram']!r} x{e['repeats']}" if reason == "loop" and e.get("ngram") else
+                         f": cosine {e['cosine']:.3f} with {e['neighbour_key']}" if reason == "near_duplicate" else
+                         f": {e['words']} words" if "words" in e else "")
+                out.append((reason.replace("_", " "), f"{reason.replace('_', ' ')}{extra}", e["key"]))
+    if q.contradictions is not None:
+        for cat, exs in q.contradictions.examples.items():
+            for e in exs[:QUALITY_EXAMPLES]:
+                out.append((f"contradiction ({cat})", f"{cat} {e['command']}, but the strategy {e['verdict']} "
+                            f"{'/'.join(e['options'])} ({e['cues']})", e["key"]))
+    if q.grounding is not None:
+        seen: dict[str, int] = {}
+        for h in q.grounding.hallucinations.to_pylist():
+            if seen.get(h["mention"], 0) < QUALITY_EXAMPLES:
+                seen[h["mention"]] = seen.get(h["mention"], 0) + 1
+                out.append((f"hallucination ({h['mention']})", f"names {h['mention']}: no such box in view", h["key"]))
+    return out
+
+
+def _blind_keys(st: Store, b: dict[str, Any], n: int, seed: int) -> list[str]:
+    """Frames of a blind pair to show side by side: drawn by seed among the keys both sets hold."""
+    keys, _ = _sampled(st, f"(SELECT key FROM {LIGHT} WHERE annotation_set = $a INTERSECT "
+                           f"SELECT key FROM {LIGHT} WHERE annotation_set = $b)", n, seed,
+                       params={"a": b["set"], "b": b["blind_set"]})
+    return keys
 
 
 # -- review mode ----------------------------------------------------------------------------------------

@@ -40,6 +40,10 @@ class SetSection:
     reference: Comparison | None = None
     refdiff: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {category: reference option}
     reviewed: dict[str, dict[str, str]] = field(default_factory=dict)  # key -> {field: verdict} the store keeps
+    #: health, contradictions, flicker, grounding (annotate.quality.SetQuality) of the set, when computed
+    quality: Any = None
+    #: the "Text quality" example cards: (kind, why, row)
+    quality_cards: list[tuple[str, str, dict[str, Any]]] = field(default_factory=list)
 
 
 @dataclass
@@ -66,6 +70,8 @@ class ReportData:
     reference_info: dict[str, Any] | None = None
     notes: list[str] = field(default_factory=list)
     review: ReviewPage | None = None
+    #: each blank-image set against its seeing twin (annotate.quality.blind), with ``frames`` side by side
+    blind: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass

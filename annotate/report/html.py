@@ -365,8 +365,81 @@ def _set_section(s: SetSection, data: ReportData, thumbs: dict[str, Thumb]) -> s
             f'<h3>Commands (click a bar to filter the gallery)</h3><div class="charts">{charts}</div>'
             f'<h3>Runs</h3>{_runs_table(s.runs)}'
             f'<h3>Most frequent failures</h3><div class="failures">{_failures(s)}</div>{ref}'
+            f'{_quality_section(s, thumbs)}'
             f'<h3>Gallery</h3><p class="muted" data-gallery-drawn>{drawn}</p>{_filters(gid, s.reference is not None, bool(s.reviewed))}'
             f'<div class="gallery" id="{gid}">{cards}</div></section>')
+
+
+def _quality_section(s: SetSection, thumbs: dict[str, Thumb]) -> str:
+    """A set's "Text quality": health, contradictions, flicker and grounding figures, then example cards."""
+    q = s.quality
+    if q is None:
+        return ""
+    figs, notes = [], []
+    h = q.health
+    if h is not None:
+        c, t = h.collapse, h.truncated
+        figs += [_figure("empty or placeholder", str(h.empty + h.placeholder + h.prompt_copy), "q_empty",
+                         bad=bool(h.empty + h.placeholder + h.prompt_copy)),
+                 _figure("generation loops", str(h.loops), "q_loops", bad=bool(h.loops)),
+                 _figure("cut by max_new_tokens", str(t["final"]), "q_cut", bad=bool(t["final"])),
+                 _figure("median words", f'{h.length["median"]:.0f}' if c["frames_with_text"] else "n/a", "q_words"),
+                 _figure("distinct strategies", str(c["distinct"]), "q_distinct"),
+                 _figure("top-10 strategies cover", pct(c["top10_share"]), "q_top10"),
+                 _figure(f"near-duplicates (cos >= {c['near_threshold']})", pct(c["near_duplicate_share"]), "q_near")]
+        if t["unknown"]:
+            notes.append(f"{t['unknown']} frame(s) have no finish reason (a backend that does not say, or rows "
+                         "written before schema 2)")
+    k = q.contradictions
+    if k is not None:
+        figs += [_figure(f"{cat} contradicts strategy", f'{pct(v["rate"])} ({v["contradicting"]}/{v["read"]})',
+                         f"q_contra_{cat}", bad=bool(v["contradicting"])) for cat, v in k.categories.items() if v["read"]]
+    g = q.grounding
+    if g is not None:
+        figs += [_figure("mention precision", pct(g.mention_precision), "q_precision",
+                         bad=bool(g.hallucinations.num_rows)),
+                 _figure("closest in-lane object named", pct(g.closest_recall), "q_recall")]
+    flicker = ""
+    f = q.flicker
+    if f is not None:
+        rows = "".join(f'<tr><td>{esc(cat)}</td><td>{pct(v["change_rate"])}</td><td>{pct(v.get("reference_change_rate"))}</td>'
+                       f'<td>{pct(v["aba_rate"])}</td><td>{pct(v.get("reference_aba_rate"))}</td></tr>'
+                       for cat, v in f.categories.items() if v["pairs"])
+        flicker = (f'<h4>Flicker ({f.ordered} frames in {f.scenes} scenes)</h4><table class="runs"><tr><th>category</th>'
+                   f'<th>changes</th><th>reference changes</th><th>A→B→A</th><th>reference A→B→A</th></tr>{rows}</table>'
+                   if rows else "")
+        if not rows:
+            notes.append(f"flicker: no two frames of a scene follow each other ({f.ordered} frames in {f.scenes} scenes)")
+    for name, why in q.skipped.items():
+        notes.append(f"{name}: not computed ({why})")
+    cards = "".join(f'<div class="card quality" data-key="{esc(row["key"])}" data-kind="{esc(kind)}">'
+                    f'{_thumb_html(row, thumbs)}<div class="body"><div class="key">{esc(row["key"])}</div>'
+                    f'<div class="err">{esc(why)}</div>{_chips(row)}{_strategy(row)}{_answers(row)}</div></div>'
+                    for kind, why, row in s.quality_cards)
+    return (f'<h3>Text quality</h3><p class="muted">What the strategy text says and whether the commands and the '
+            f'boxes agree with it (docs/quality.md explains every figure and its thresholds).</p>'
+            f'<div class="figures">{"".join(figs)}</div>{flicker}'
+            + (f'<ul class="muted">{"".join(f"<li>{esc(n)}</li>" for n in notes)}</ul>' if notes else "")
+            + (f'<h4>Examples</h4><div class="gallery">{cards}</div>' if cards else
+               '<p class="muted">No frame flagged.</p>'))
+
+
+def _blind_section(b: dict[str, Any], thumbs: dict[str, Thumb]) -> str:
+    """A blank-image set beside its seeing twin: what the image earns, per category, and frames side by side."""
+    rows = "".join(
+        f'<tr><td>{esc(cat)}</td><td>{v["frames"]}</td><td>{pct(v.get("agreement"))}</td>'
+        f'<td>{pct(v.get("blind_agreement"))}</td><td>{pct(v.get("image_share"))}</td><td>{pct(v["same_answer"])}</td></tr>'
+        for cat, v in b["categories"].items() if v["frames"])
+    frames = "".join(f'<div class="pair" data-key="{esc(own["key"])}">{_thumb_html(own, thumbs)}'
+                     f'{_side(own, "with the image", {}, key=own["key"])}{_side(blind, "blank image", {})}</div>'
+                     for own, blind in b.get("frames", []))
+    return (f'<section class="block blind" data-blind="{esc(b["set"])} {esc(b["blind_set"])}"><h2>Blind baseline: set '
+            f'<code>{esc(b["set"])}</code> beside its blank-image twin <code>{esc(b["blind_set"])}</code></h2>'
+            f'<p class="muted">Same model and prompts, a mid-grey image of the frame\'s size instead of the frame. '
+            f'What the blind set still gets right comes from the prompt and the data\'s priors; the image earns the '
+            f'rest (docs/quality.md, "The blind baseline").</p><table class="runs"><tr><th>category</th><th>frames</th>'
+            f'<th>agreement with the image</th><th>without</th><th>share the image earns</th><th>same answer</th></tr>'
+            f'{rows}</table><h3>Frames side by side</h3>{frames or "<p class=muted>No frame both sets hold.</p>"}</section>')
 
 
 def _pair_section(c: Comparison, a: str, thumbs: dict[str, Thumb]) -> str:
@@ -460,6 +533,8 @@ def render(data: ReportData) -> Page:
         if s.reference is not None:
             paths += [own["image_path"] for own, _, _ in s.reference.frames]
     paths += [own["image_path"] for c in data.pairs for own, _, _ in c.frames]
+    paths += [row["image_path"] for s in data.sets for _, _, row in s.quality_cards]
+    paths += [own["image_path"] for b in data.blind for own, _ in b.get("frames", [])]
     thumbs = thumbnails(paths)
     review_thumbs = (thumbnails([r["image_path"] for r in data.review.rows], width=REVIEW_WIDTH, prefix="r")
                      if data.review is not None else {})
@@ -495,6 +570,7 @@ def render(data: ReportData) -> Page:
     body = "".join(_set_section(s, data, thumbs) for s in data.sets)
     if not data.sets:
         body = '<section class="block"><p>The store holds no annotations yet.</p></section>'
+    body += "".join(_blind_section(b, thumbs) for b in data.blind)
     body += "".join(_pair_section(c, a, thumbs) for c, a in zip(data.pairs, data.pair_of))
     review, review_json = "", ""
     if data.review is not None:

@@ -78,3 +78,19 @@ def test_eval_against_the_blind_twin_says_how_much_the_image_earns(blind_store):
     text = _realad("eval", store, "--reference-root", root, "--source", "nuscenes", "--version", "v1.0-mini").output
     assert f"blind baseline: set {ids['frame']} against its blank-image twin {ids['blank']}" in text
     assert "the image earns" in text
+
+
+def test_the_report_puts_the_blind_set_beside_the_real_one(blind_store, tmp_path):
+    from annotate.report import write_report
+    from annotate.reference import compute_reference
+
+    root, store, ids = blind_store
+    with open_store(store) as st:
+        page = write_report(st, tmp_path / "r.html", reference=compute_reference(root, "nuscenes", version="v1.0-mini"),
+                            reference_info={"root": str(root)})
+    html = page.path.read_text()
+    assert html.count("<h3>Text quality</h3>") == 2  # one per set
+    block = html[html.index(f'data-blind="{ids["frame"]} {ids["blank"]}"'):]
+    block = block[:block.index("</section>")]
+    assert "share the image earns" in block and block.count('class="pair"') == 6  # every frame, side by side
+    assert "with the image" in block and "blank image" in block

@@ -63,3 +63,25 @@ def test_grounding_flags_the_named_objects_that_have_no_box(planted):
     # says "the car")
     missed = {m["key"] for m in g["missed"]}
     assert missed == {keys[i] for i in (0, 1, 2, 4, 15)}
+
+
+def test_the_report_shows_the_planted_frames_as_text_quality_cards(tmp_path_factory):
+    import re
+
+    from annotate.report import write_report
+    from store import open_store
+
+    root, store, keys = qs.build(tmp_path_factory.mktemp("planted-report"))
+    ref = compute_reference(root, "nuscenes", version="v1.0-mini")
+    with open_store(store) as st:
+        page = write_report(st, tmp_path_factory.mktemp("page") / "r.html", reference=ref,
+                            reference_info={"root": str(root)})
+    html = page.path.read_text()
+    cards = set(re.findall(r'class="card quality" data-key="([0-9a-f]+)" data-kind="([^"]+)"', html))
+    for key in qs.planted("loop", keys):
+        assert (key, "loop") in cards
+    for key in qs.planted("contradiction speed", keys):
+        assert (key, "contradiction (speed)") in cards
+    for key in qs.planted("hallucination bus", keys):
+        assert (key, "hallucination (bus)") in cards
+    assert {k for k, kind in cards if kind == "empty"} == qs.planted("empty", keys)
