@@ -15,7 +15,7 @@ All of them read one table of the evaluated rows (:mod:`~annotate.quality.rows`)
 over the store; ``realad eval`` (:func:`annotate.evaluate.evaluate`) reuses the table it joins to the
 reference, so agreement and quality cost one pass together. For notebooks, one call::
 
-    from annotate.quality import quality
+    from annotate.evaluate import quality
     q = quality("STORE")                      # health and contradictions (and flicker where frames have a time)
     q = quality("STORE", reference=ref, dataset_root="/data/nuscenes", source="nuscenes")  # + grounding, blind
     q.sets[0].quality.health.collapse["top10_share"]
@@ -23,8 +23,6 @@ reference, so agreement and quality cost one pass together. For notebooks, one c
 """
 from __future__ import annotations
 
-import os
-from collections.abc import Iterable
 from typing import Any
 
 from annotate.quality.sections import (
@@ -39,29 +37,6 @@ from annotate.quality.sections import (
     set_quality,
     set_text,
 )
-
-
-def quality(store: str | os.PathLike | Any, set_id: str | None = None, *, sections: Iterable[str] | None = None,
-            reference: Any = None, dataset_root: str | os.PathLike | None = None, source: str | None = None,
-            version: str = "v1.0-mini", embeddings: bool = True) -> Any:
-    """The quality figures of every set of ``store`` (or ``set_id``): :func:`annotate.evaluate.evaluate`
-    with the quality sections only (``sections`` picks among :data:`SECTIONS`), its
-    :class:`~annotate.evaluate.EvalReport` (each set's ``quality``, the ``blind`` pairs).
-
-    ``reference`` (a table as :func:`annotate.reference.load_reference` gives; None: the store's own,
-    if it keeps one) adds the reference's flicker beside the set's and the blind baseline's
-    agreements; ``dataset_root`` with ``source="nuscenes"`` adds grounding against its boxes.
-    """
-    from annotate.evaluate import evaluate
-    from annotate.quality.grounding import nuscenes_boxes
-
-    secs = tuple(s for s in check_sections(sections) if s != "agreement")
-    boxes = None
-    if "grounding" in secs and dataset_root is not None:
-        if source != "nuscenes":
-            raise QualityError(f"grounding reads nuScenes boxes; source {source!r} has none here")
-        boxes = nuscenes_boxes(dataset_root, version)
-    return evaluate(store, reference, set_id, sections=secs, boxes=boxes, embeddings=embeddings)
 
 
 def health_by_set(store: Any, *, embeddings: bool = True) -> dict[str, Any]:
@@ -92,4 +67,4 @@ def add_health(stats: dict[str, Any], healths: dict[str, Any], *, keys: bool = F
 
 
 __all__ = ["ALL_SECTIONS", "NO_REFERENCE_SECTIONS", "QualityError", "SECTIONS", "SetQuality", "blind_pairs",
-           "add_health", "blind_text", "check_sections", "health_by_set", "quality", "set_quality", "set_text"]
+           "add_health", "blind_text", "check_sections", "health_by_set", "set_quality", "set_text"]

@@ -63,12 +63,12 @@ class QualityRows:
     def __init__(self, st: Store, ids: Sequence[str], *, extra: str = "", joins: str = "") -> None:
         self.st, self.ids = st, list(ids)
         self.table = f"_realad_quality_rows_{next(_COUNTER)}"
-        st.sql(f"CREATE OR REPLACE TEMP TABLE {self.table} AS SELECT {row_select(st)}, a.shard, a.shard_row"
+        st.execute(f"CREATE OR REPLACE TEMP TABLE {self.table} AS SELECT {row_select(st)}, a.shard, a.shard_row"
                f"{', ' + extra if extra else ''} FROM annotations_all AS a {joins} "
                "WHERE NOT a.shadowed AND list_contains($ids, a.annotation_set)", {"ids": self.ids})
 
     def close(self) -> None:
-        self.st.sql(f"DROP TABLE IF EXISTS {self.table}")
+        self.st.execute(f"DROP TABLE IF EXISTS {self.table}")
 
 
 __all__ = ["ROW_COLUMNS", "QualityRows", "row_select"]

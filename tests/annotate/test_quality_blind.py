@@ -81,8 +81,8 @@ def test_eval_against_the_blind_twin_says_how_much_the_image_earns(blind_store):
 
 
 def test_the_report_puts_the_blind_set_beside_the_real_one(blind_store, tmp_path):
-    from annotate.report import write_report
     from annotate.reference import compute_reference
+    from annotate.report import write_report
 
     root, store, ids = blind_store
     with open_store(store) as st:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import quality_store as qs
 
-from annotate.quality import quality
+from annotate.evaluate import quality
 from annotate.reference import compute_reference
 
 
