@@ -29,6 +29,7 @@ from store.outputs import check_output, write_output
 from store.reader import Store
 from store.runs import origin_text, served_text
 from store.stats import store_stats
+from store.upgrade import upgrade
 from store.verify import verify
 from store.writer import parquet_options
 
@@ -126,7 +127,14 @@ def register(app: typer.Typer) -> None:
 
 
 def register_maintenance(store_app: typer.Typer) -> None:
-    """Add ``compact`` and ``verify`` to the ``realad store`` group."""
+    """Add ``compact``, ``verify`` and ``upgrade`` to the ``realad store`` group."""
+
+    @store_app.command("upgrade")
+    def upgrade_cmd(store: str = typer.Argument(..., help="Store folder.")) -> None:
+        """Rewrite a store written by an older version in this version's schema (every row kept, set ids
+        unchanged); a store already current is left as it is. Prints what was done as JSON."""
+        with cli_errors():
+            typer.echo(json.dumps(upgrade(store)))
 
     @store_app.command("compact")
     def compact_cmd(

@@ -7,7 +7,9 @@ import json
 import pyarrow.parquet as pq
 import pytest
 from store_rows import ENCODER, make_table
+from typer.testing import CliRunner
 
+from annotate.cli import app
 from schemas import SCHEMA_VERSION
 from store import StoreMismatchError, StoreWriter, open_store
 from store.upgrade import upgrade
@@ -44,7 +46,9 @@ def test_an_older_store_is_refused_with_the_upgrade_command_then_upgraded_row_fo
         for r in pq.read_table(root / e["file"]).to_pylist():
             before[r["key"]] = r
     sets_before = set(json.loads((root / "manifest.json").read_text())["annotation_sets"])
-    done = upgrade(root)
+    run = CliRunner().invoke(app, ["store", "upgrade", str(root)])  # what the refusal names
+    assert run.exit_code == 0, run.output
+    done = json.loads(run.stdout)
     assert done["from_version"] == 1 and done["to_version"] == SCHEMA_VERSION
     assert done["rewritten_shards"] == 2 and done["rows"] == len(keys)
     with open_store(root) as st:
