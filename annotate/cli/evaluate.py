@@ -137,7 +137,8 @@ def register(app: typer.Typer) -> None:
                     report = compare_sets(st, set_id, against_set, categories=category, reference=table)
                 else:  # none given: the reference the store keeps (realad store add-reference), if any
                     report = evaluate(st, table, set_id, categories=category, reference_info=info,
-                                      sections=sections if section else None)
+                                      sections=sections if section else None,
+                                      frames=as_json or bool(listed))  # every flagged frame only where shown
             if plots:
                 for path in write_plots(report, plots):
                     typer.echo(f"wrote {path}", err=True)

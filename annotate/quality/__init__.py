@@ -52,7 +52,7 @@ def health_by_set(store: Any, *, embeddings: bool = True) -> dict[str, Any]:
     if not infos:
         return {}
     with closing(QualityRows(store, list(infos))) as rows:
-        return {sid: health(store, rows.table, sid, prompt=prompt_text(info), embeddings=embeddings)
+        return {sid: health(rows, sid, prompt=prompt_text(info), embeddings=embeddings)
                 for sid, info in infos.items()}
 
 

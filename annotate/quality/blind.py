@@ -19,13 +19,14 @@ from __future__ import annotations
 
 from typing import Any
 
+from annotate.quality.rows import QualityRows
 from schemas import CATEGORIES
-from store import Store
 
 
-def blind_comparison(st: Store, rows_table: str, seeing: str, blind: str, *, reference: bool) -> dict[str, Any]:
+def blind_comparison(rows: QualityRows, seeing: str, blind: str, *, reference: bool) -> dict[str, Any]:
     """Per category the figures of the module docstring, from the rows table (both sets in it);
     ``reference``: the table has ``ref_<category>`` columns."""
+    st, rows_table = rows.st, rows.table
     out: dict[str, Any] = {"set": seeing, "blind_set": blind, "categories": {}}
     for cat in CATEGORIES:
         ref = f" AND a.ref_{cat} IS NOT NULL" if reference else ""

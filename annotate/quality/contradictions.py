@@ -13,8 +13,8 @@ Per category:
   intersection" with RIGHT_TURN; "no need to brake" with EMERGENCY_BRAKE);
 - ``rate``: contradicting / read; ``rate_of_frames``: contradicting / frames with a valid command.
 
-Plus the frames listed (key, category, command, what the strategy allows or excludes, the cues
-read) and ``mixed``: frames whose strategy asserts two incompatible options of one category
+Plus the frames listed in storage order (key, category, command, what the strategy allows or
+excludes, the cues read) and ``mixed``: frames whose strategy asserts two incompatible options of one category
 ("slow down ... speed up"), which are never called contradicting.
 """
 from __future__ import annotations
@@ -26,50 +26,65 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from annotate.quality.lexicon import read_commands
+from annotate.quality.rows import QualityRows, storage_order
 from schemas import CATEGORIES
-from store import Store
 
 EXAMPLES = 5
 
 
 @dataclass
 class Contradictions:
-    """The figures of one set; ``frames`` lists every contradicting (key, category)."""
+    """The figures of one set; ``frames`` lists every contradicting (key, category) with ``rule``, an
+    index into ``rules`` (what the strategy allows or excludes there, and the cues read)."""
 
     commanded: int  # frames with a valid command
     categories: dict[str, dict[str, Any]]
-    frames: pa.Table  # key, category, command, verdict, options, cues
+    frames: pa.Table  # key, category, command, rule
+    rules: list[dict[str, Any]] = field(default_factory=list)  # verdict, options, cues
     mixed: int = 0
     examples: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
+    def rows(self, table: pa.Table | None = None) -> list[dict[str, Any]]:
+        """Frames (all, or ``table``'s) as dicts: key, category, command, verdict, options, cues."""
+        t = self.frames if table is None else table
+        return [{k: v for k, v in r.items() if k != "rule"} | self.rules[r["rule"]] for r in t.to_pylist()]
+
+    @property
+    def count(self) -> int:
+        """(frame, category) pairs that contradict (``frames`` lists them when asked for)."""
+        return sum(v["contradicting"] for v in self.categories.values())
+
     def to_dict(self, keys: bool = True) -> dict[str, Any]:
         out = {"commanded": self.commanded, "categories": self.categories, "mixed": self.mixed,
-               "count": self.frames.num_rows, "examples": self.examples}
-        if keys:
-            out["frames"] = self.frames.to_pylist()
+               "count": self.count, "examples": self.examples}
+        if keys and self.frames.num_rows == self.count:
+            out["frames"] = self.rows()
         return out
 
 
 _FRAMES_SCHEMA = pa.schema([("key", pa.string()), ("category", pa.string()), ("command", pa.string()),
-                            ("verdict", pa.string()), ("options", pa.list_(pa.string())), ("cues", pa.string())])
+                            ("rule", pa.int32())])
 
 
-def contradictions(st: Store, rows_table: str, set_id: str) -> Contradictions:
-    """The contradictions of ``set_id`` (see the module docstring)."""
-    p = {"s": set_id}
+def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Contradictions:
+    """The contradictions of ``set_id`` (see the module docstring); ``frames=False`` lists only the
+    examples, not every contradicting frame."""
+    st, p = rows.st, {"s": set_id}
     cats = ", ".join(CATEGORIES)
-    combos = st.sql(f"SELECT text_id, any_value(strategy_text) AS t, {cats}, count(*) AS n FROM {rows_table} "
-                    f"WHERE annotation_set = $s AND command_valid GROUP BY text_id, {cats} "
-                    f"ORDER BY text_id, {cats}", p).to_pylist()
+    texts = dict(zip(*st.sql(f"SELECT text_id, t FROM {rows.texts(set_id)}").to_pydict().values()))
+    combos = st.sql(f"SELECT text_id, {cats}, count(*) AS n FROM {rows.table} "
+                    f"WHERE annotation_set = $s AND command_valid GROUP BY ALL ORDER BY ALL", p).to_pylist()
     readings: dict[int, Any] = {}
     stats = {c: {"read": 0, "contradicting": 0} for c in CATEGORIES}
-    bad: list[dict[str, Any]] = []
+    rules: list[dict[str, Any]] = []
+    bad: dict[str, list[dict[str, Any]]] = {c: [] for c in CATEGORIES}  # (text_id, option) that contradict
+    seen: set[tuple[int, str, str]] = set()
     commanded = mixed = 0
     for c in combos:
         commanded += c["n"]
         r = readings.get(c["text_id"])
         if r is None:
-            r = readings[c["text_id"]] = read_commands(c["t"])
+            r = readings[c["text_id"]] = read_commands(texts.get(c["text_id"]))
         mixed += c["n"] if r.mixed else 0
         verdicts = r.verdicts()
         for cat in CATEGORIES:
@@ -78,41 +93,50 @@ def contradictions(st: Store, rows_table: str, set_id: str) -> Contradictions:
             stats[cat]["read"] += c["n"]
             if r.contradicts(cat, c[cat]):
                 stats[cat]["contradicting"] += c["n"]
-                kind, opts = verdicts[cat]
-                bad.append({"text_id": c["text_id"], **{k: c[k] for k in CATEGORIES}, "category": cat,
-                            "verdict": kind, "options": sorted(opts),
-                            "cues": "; ".join(f"{name} ({mode})" for name, mode in r.cues if mode in ("asserted", "negated")),
-                            "n": c["n"]})
+                if (c["text_id"], cat, c[cat]) not in seen:
+                    seen.add((c["text_id"], cat, c[cat]))
+                    kind, opts = verdicts[cat]
+                    rules.append({"verdict": kind, "options": sorted(opts), "cues": "; ".join(
+                        f"{name} ({mode})" for name, mode in r.cues if mode in ("asserted", "negated"))})
+                    bad[cat].append({"text_id": c["text_id"], "option": c[cat], "rule": len(rules) - 1})
     for cat in CATEGORIES:
-        s = stats[cat]
-        s["rate"] = s["contradicting"] / s["read"] if s["read"] else None
-        s["rate_of_frames"] = s["contradicting"] / commanded if commanded else None
-    frames = _FRAMES_SCHEMA.empty_table()
-    if bad:
-        con = st.connection()
-        con.register("_realad_contradicting", pa.Table.from_pylist(bad))
-        try:
-            match = " AND ".join(f"r.{c} IS NOT DISTINCT FROM b.{c}" for c in CATEGORIES)
-            frames = st.sql(
-                f"SELECT r.key, b.category, CASE b.category {' '.join(f'WHEN {c!r} THEN r.{c}' for c in CATEGORIES)} END "
-                f"AS command, b.verdict, b.options, b.cues FROM {rows_table} AS r "
-                f"JOIN _realad_contradicting AS b ON r.text_id = b.text_id AND {match} "
-                f"WHERE r.annotation_set = $s AND r.command_valid ORDER BY r.key, b.category", p).cast(_FRAMES_SCHEMA)
+        s_ = stats[cat]
+        s_["rate"] = s_["contradicting"] / s_["read"] if s_["read"] else None
+        s_["rate_of_frames"] = s_["contradicting"] / commanded if commanded else None
+    parts = []
+    con = st.connection()
+    for cat in CATEGORIES:
+        if not bad[cat]:
+            continue
+        name = f"_realad_contradicting_{cat}"
+        con.register(name, pa.Table.from_pylist(bad[cat]))
+        try:  # one join on (text, option) per category: a contradiction depends on nothing else
+            parts.append(st.sql(f"SELECT r.key, '{cat}' AS category, r.{cat} AS command, b.rule::INTEGER AS rule, "
+                                f"{CATEGORIES.index(cat)} AS o, r.shard, r.shard_row FROM {rows.table} AS r "
+                                f"JOIN {name} AS b ON r.text_id = b.text_id AND r.{cat} = b.option "
+                                "WHERE r.annotation_set = $s AND r.command_valid"
+                                + ("" if frames else f" ORDER BY r.shard, r.shard_row LIMIT {EXAMPLES}"), p))
         finally:
-            con.unregister("_realad_contradicting")
-    examples = {}
+            con.unregister(name)
+    listed = _FRAMES_SCHEMA.empty_table()
+    if parts:  # in storage order, categories in canonical order
+        both = pa.concat_tables(parts)
+        order = storage_order(both, both.column("o").to_numpy())
+        listed = both.select(["key", "category", "command", "rule"]).take(pa.array(order)).cast(_FRAMES_SCHEMA)
+    result = Contradictions(commanded, stats, listed if frames else _FRAMES_SCHEMA.empty_table(), rules, mixed)
     for cat in CATEGORIES:
-        of_cat = frames.filter(pc.equal(frames.column("category"), cat))
+        of_cat = listed.filter(pc.equal(listed.column("category"), cat))
         if of_cat.num_rows:
-            examples[cat] = of_cat.slice(0, EXAMPLES).to_pylist()
+            result.examples[cat] = result.rows(of_cat.slice(0, EXAMPLES))
+    examples = result.examples
     shown = sorted({e["key"] for exs in examples.values() for e in exs})
-    if shown:  # the strategy of each example, read for these few keys only
-        text = dict(zip(*st.sql(f"SELECT key, strategy_text FROM {rows_table} WHERE annotation_set = $s "
+    if shown:  # the strategy of each example, for these few keys only
+        text = dict(zip(*st.sql(f"SELECT key, text_id FROM {rows.table} WHERE annotation_set = $s "
                                 "AND list_contains($k, key)", {**p, "k": shown}).to_pydict().values()))
         for exs in examples.values():
             for e in exs:
-                e["strategy_text"] = text.get(e["key"])
-    return Contradictions(commanded, stats, frames, mixed, examples)
+                e["strategy_text"] = texts.get(text.get(e["key"]))
+    return result
 
 
 __all__ = ["Contradictions", "contradictions"]

@@ -20,30 +20,38 @@ table (:mod:`annotate.quality.rows`), ordered and compared in numpy.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from annotate.quality.rows import QualityRows
 from schemas import CATEGORIES, OPTIONS
-from store import Store
+
+EXAMPLES = 5
 
 
 @dataclass
 class Flicker:
-    """The flicker figures of one set; ``frames``: the middle frames of A -> B -> A (key, category, options)."""
+    """The flicker figures of one set; ``frames``: the middle frames of A -> B -> A (key, category, options),
+    when asked for; ``examples``: the first few of each category."""
 
     ordered: int  # frames with a scene and a time
     scenes: int
     categories: dict[str, dict[str, Any]]
     frames: pa.Table
+    examples: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+    @property
+    def count(self) -> int:
+        return sum(v["aba"] for v in self.categories.values())
 
     def to_dict(self, keys: bool = True) -> dict[str, Any]:
         out = {"ordered_frames": self.ordered, "scenes": self.scenes, "categories": self.categories,
-               "count": self.frames.num_rows}
-        if keys:
+               "count": self.count, "examples": self.examples}
+        if keys and self.frames.num_rows == self.count:
             out["frames"] = self.frames.to_pylist()
         return out
 
@@ -54,25 +62,23 @@ def _codes(col: str) -> str:
     return f"coalesce(list_position({list(OPTIONS[cat])!r}, {col}) - 1, -1)::TINYINT AS {col}"
 
 
-def flicker(st: Store, rows_table: str, set_id: str, *, reference: bool = False) -> Flicker:
-    """The flicker of ``set_id``; ``reference``: the rows table has ``ref_<category>`` columns to compare.
+def flicker(rows: QualityRows, set_id: str, *, reference: bool = False, frames: bool = True) -> Flicker:
+    """The flicker of ``set_id``; ``reference``: the rows table has ``ref_<category>`` columns to compare;
+    ``frames=False``: the counts and a few examples, not every flagged frame.
 
-    One scan of the rows table (options as small integers); the time order and the comparisons of
-    consecutive frames are numpy over the scan (a sort by scene and time, then vectorised compares).
+    One scan of the rows table (options as small integers, rows named by where they are stored); the
+    time order and the comparisons of consecutive frames are numpy over the scan (a sort by scene and
+    time, then vectorised compares); keys are read for the frames listed only.
     """
     cols = list(CATEGORIES) + ([f"ref_{c}" for c in CATEGORIES] if reference else [])
-    t = st.sql(f"SELECT hash(scene) AS scene, ord, key, {', '.join(_codes(c) for c in cols)} FROM {rows_table} "
-               "WHERE annotation_set = $s AND scene IS NOT NULL AND ord IS NOT NULL", {"s": set_id})
+    t = rows.st.sql(f"SELECT scene, ord, (hash(shard) >> 1)::BIGINT AS sh, shard_row, "
+                    f"{', '.join(_codes(c) for c in cols)} FROM {rows.table} "
+                    "WHERE annotation_set = $s AND scene IS NOT NULL AND ord IS NOT NULL", {"s": set_id})
     n = t.num_rows
-    scene = t.column("scene").to_numpy()
-    ord_ = t.column("ord").to_numpy()
-    keys = t.column("key").combine_chunks()
-    order = np.lexsort((ord_, scene))  # by scene, then time
-    sc, od = scene[order], ord_[order]
-    if n > 1 and ((sc[1:] == sc[:-1]) & (od[1:] == od[:-1])).any():  # equal times in a scene: by key too
-        ranks = pc.rank(keys, sort_keys="ascending", tiebreaker="first").to_numpy()
-        order = np.lexsort((ranks, ord_, scene))
-        sc = scene[order]
+    scene, ord_ = t.column("scene").to_numpy(), t.column("ord").to_numpy()
+    sh, srow = t.column("sh").to_numpy(), t.column("shard_row").to_numpy()
+    order = np.lexsort((srow, sh, ord_, scene))  # by scene, then time (equal times: by where they are stored)
+    sc = scene[order]
     same = sc[1:] == sc[:-1]  # (i, i+1) in one scene
     same3 = same[1:] & same[:-1]  # (i, i+1, i+2) in one scene
 
@@ -80,7 +86,7 @@ def flicker(st: Store, rows_table: str, set_id: str, *, reference: bool = False)
         return a / b if b else None
 
     figures: dict[str, dict[str, int]] = {}
-    flips: list[tuple[np.ndarray, pa.Table]] = []  # per category: sorted positions and frames of A -> B -> A
+    flips: list[tuple[str, np.ndarray, np.ndarray]] = []  # per category: middle positions, options (sorted order)
     for col in cols:
         a = t.column(col).to_numpy()[order].astype(np.int16)
         ok = a >= 0
@@ -91,11 +97,7 @@ def flicker(st: Store, rows_table: str, set_id: str, *, reference: bool = False)
                         "triples": int(triples.sum()), "aba": int(aba.sum())}
         if col in CATEGORIES and aba.any():
             mid = np.flatnonzero(aba) + 1
-            names = pa.array(OPTIONS[col])
-            flips.append((mid, pa.table({
-                "key": keys.take(pa.array(order[mid])), "category": pa.array(np.full(len(mid), col)),
-                "before": names.take(pa.array(a[mid - 1])), "option": names.take(pa.array(a[mid])),
-                "after": names.take(pa.array(a[mid + 1]))}, schema=_FRAMES_SCHEMA)))
+            flips.append((col, mid if frames else mid[:EXAMPLES], a))
     out: dict[str, dict[str, Any]] = {}
     for c in CATEGORIES:
         f = figures[c]
@@ -107,12 +109,35 @@ def flicker(st: Store, rows_table: str, set_id: str, *, reference: bool = False)
             ref_rate = fig["reference_change_rate"]
             fig["ratio"] = fig["change_rate"] / ref_rate if ref_rate and fig["change_rate"] is not None else None
         out[c] = fig
-    frames = _FRAMES_SCHEMA.empty_table()
+    listed = _FRAMES_SCHEMA.empty_table()
     if flips:  # in scene and time order, categories in canonical order
-        pos = np.concatenate([m for m, _ in flips])
-        rank = np.concatenate([np.full(len(m), i) for i, (m, _) in enumerate(flips)])
-        frames = pa.concat_tables([f for _, f in flips]).take(pa.array(np.lexsort((rank, pos))))
-    return Flicker(n, len(np.unique(scene)), out, frames)
+        pos = np.concatenate([m for _, m, _ in flips])
+        keys = _keys_at(rows, set_id, sh[order[pos]], srow[order[pos]])
+        parts, at = [], 0
+        for col, mid, a in flips:
+            names = pa.array(OPTIONS[col])
+            parts.append(pa.table({"key": keys.slice(at, len(mid)), "category": pa.array(np.full(len(mid), col)),
+                                   "before": names.take(pa.array(a[mid - 1])), "option": names.take(pa.array(a[mid])),
+                                   "after": names.take(pa.array(a[mid + 1]))}, schema=_FRAMES_SCHEMA))
+            at += len(mid)
+        rank = np.concatenate([np.full(len(m), i) for i, (_, m, _) in enumerate(flips)])
+        listed = pa.concat_tables(parts).take(pa.array(np.lexsort((rank, pos))))
+    examples = {c: listed.filter(pc.equal(listed.column("category"), c)).slice(0, EXAMPLES).to_pylist()
+                for c in CATEGORIES if figures[c]["aba"]}
+    return Flicker(n, len(np.unique(scene)), out, listed if frames else _FRAMES_SCHEMA.empty_table(), examples)
+
+
+def _keys_at(rows: QualityRows, set_id: str, sh: np.ndarray, srow: np.ndarray) -> pa.Array:
+    """The keys of the set's rows stored at (shard hash ``sh``, ``shard_row``), in the given order."""
+    con = rows.st.connection()
+    con.register("_realad_flicker_at", pa.table({"sh": sh, "shard_row": srow, "i": np.arange(len(sh))}))
+    try:
+        t = rows.st.sql(f"SELECT p.i, r.key FROM _realad_flicker_at AS p JOIN {rows.table} AS r "
+                        "ON r.shard_row = p.shard_row AND (hash(r.shard) >> 1)::BIGINT = p.sh "
+                        "WHERE r.annotation_set = $s", {"s": set_id})
+    finally:
+        con.unregister("_realad_flicker_at")
+    return t.column("key").combine_chunks().take(pc.sort_indices(t.column("i")))
 
 
 _FRAMES_SCHEMA = pa.schema([("key", pa.string()), ("category", pa.string()), ("before", pa.string()),

@@ -37,7 +37,7 @@ import numpy as np
 import pyarrow as pa
 
 from annotate.quality.lexicon import DETECTION_CLASSES, MENTIONS, read_objects
-from store import Store
+from annotate.quality.rows import QualityRows
 
 #: nuScenes detection benchmark ranges (``detection_cvpr_2019`` config, ``class_range``), metres.
 CLASS_RANGE: dict[str, float] = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_vehicle": 50,
@@ -174,12 +174,14 @@ class Grounding:
         return out
 
 
-def grounding(st: Store, rows_table: str, set_id: str, boxes: Boxes) -> Grounding:
+def grounding(quality_rows: QualityRows, set_id: str, boxes: Boxes) -> Grounding:
     """The grounding of ``set_id`` against ``boxes`` (see the module docstring)."""
+    st = quality_rows.st
     con = st.connection()
     con.register("_realad_samples", pa.table({"key": sorted(boxes.samples)}))
     try:
-        rows = st.sql(f"SELECT r.key, r.text_id, r.strategy_text FROM {rows_table} AS r "
+        rows = st.sql(f"SELECT r.key, r.text_id, x.t AS strategy_text FROM {quality_rows.table} AS r "
+                      f"LEFT JOIN {quality_rows.texts(set_id)} AS x USING (text_id) "
                       "WHERE r.annotation_set = $s AND r.key IN (SELECT key FROM _realad_samples) ORDER BY r.key",
                       {"s": set_id})
     finally:

@@ -25,8 +25,8 @@ Per annotation set, over its current rows (one row per key), from the rows table
   included; distinct texts compared by :func:`annotate.quality.neardup.near_duplicates`, never an
   N x N matrix).
 
-Flagged frames by key and reason: ``empty``, ``placeholder``, ``prompt_copy``, ``loop``,
-``short``, ``long``, ``truncated`` and ``near_duplicate``.
+Flagged frames by key and reason (in storage order): ``empty``, ``placeholder``, ``prompt_copy``,
+``loop``, ``short``, ``long``, ``truncated`` and ``near_duplicate``.
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from annotate.quality.neardup import THRESHOLD, near_duplicates
-from store import Store
+from annotate.quality.rows import QualityRows, storage_order
 
 PLACEHOLDERS: tuple[str, ...] = (
     "n/a", "na", "none", "null", "nil", "unknown", "todo", "tbd", "placeholder", "answer", "strategy", "your answer",
@@ -82,7 +82,8 @@ class Health:
     truncated: dict[str, int]
     collapse: dict[str, Any]
     examples: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
-    flagged: dict[str, pa.Array] = field(default_factory=dict)
+    flagged: dict[str, pa.Array] = field(default_factory=dict)  # empty when asked without frames
+    counts: dict[str, int] = field(default_factory=dict)  # frames flagged per reason
 
     def share(self, n: int) -> float | None:
         return n / self.frames if self.frames else None
@@ -93,8 +94,8 @@ class Health:
                   for k in ("empty", "placeholder", "prompt_copy", "loops")},
                "length": self.length, "truncated": dict(self.truncated, share=self.share(self.truncated["final"])),
                "collapse": self.collapse, "examples": self.examples,
-               "flagged_counts": {r: len(self.flagged.get(r, [])) for r in REASONS}}
-        if keys:
+               "flagged_counts": {r: self.counts.get(r, 0) for r in REASONS}}
+        if keys and self.flagged:
             out["flagged"] = {r: self.flagged[r].to_pylist() for r in REASONS if r in self.flagged}
         return out
 
@@ -109,14 +110,15 @@ def _weighted_percentiles(values: np.ndarray, weights: np.ndarray, qs: tuple[flo
     return [float(v[min(len(v) - 1, int(np.searchsorted(cum, q / 100 * total, side="left")))]) for q in qs]
 
 
-def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None,
-           embeddings: bool = True) -> Health:
-    """The health of ``set_id`` from the rows table ``rows_table`` (:class:`annotate.quality.rows.QualityRows`).
+def health(rows: QualityRows, set_id: str, *, prompt: str | None = None, embeddings: bool = True,
+           frames: bool = True) -> Health:
+    """The health of ``set_id`` from the evaluated rows (:class:`annotate.quality.rows.QualityRows`);
+    ``frames=False`` gives the counts and examples without listing every flagged key.
 
     ``prompt``: the set's strategy prompt text (for the prompt-copy check; None skips it).
     ``embeddings=False`` skips the near-duplicate search (exact duplicates are still counted).
     """
-    p = {"s": set_id}
+    st, rows_table, p = rows.st, rows.table, {"s": set_id}
     body = _BODY_SQL.format(t="t")
     windows = _prompt_windows(prompt)
     con = st.connection()
@@ -129,11 +131,7 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
     placeholders = ", ".join("'" + x.replace("'", "''") + "'" for x in PLACEHOLDERS)
     try:
         texts = st.sql(f"""
-            WITH d AS (SELECT text_id, any_value(strategy_text) AS t, count(*) AS n, min(key) AS k,
-                              bool_or(strategy_valid) AS valid, arg_min(shard, key) AS shard,
-                              arg_min(shard_row, key) AS shard_row
-                       FROM {rows_table} WHERE annotation_set = $s GROUP BY text_id),
-                 b AS (SELECT *, {body} AS body FROM d),
+            WITH b AS (SELECT *, {body} AS body FROM {rows.texts(set_id)}),
                  c AS (SELECT *, trim(regexp_replace(body, '[^a-z0-9'' ]+', ' ', 'g')) AS clean FROM b),
                  w AS (SELECT *, CASE WHEN clean = '' THEN [] ELSE string_split_regex(clean, '\\s+') END AS w FROM c)
             SELECT text_id, t, n, k, valid, shard, shard_row, len(w) AS words,
@@ -145,16 +143,16 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
                         THEN 1 - len(list_distinct(list_transform(range(1, len(w) - 2),
                                                                   lambda i: array_to_string(w[i:i+3], ' ')))) / (len(w) - 3)
                         ELSE 0 END AS rep4
-            FROM w ORDER BY k NULLS FIRST""", p)  # a fixed order: ties in the examples fall the same way every time
+            FROM w ORDER BY k NULLS FIRST""")  # a fixed order: ties in the examples fall the same way every time
         cut = st.sql(f"SELECT count(*) FILTER (WHERE strategy_finish = 'length') AS final, "
                      f"count(*) FILTER (WHERE strategy_cut > 0) AS any_attempt, "
-                     f"count(*) FILTER (WHERE strategy_finish IS NULL AND strategy_text IS NOT NULL) AS unknown "
+                     f"count(*) FILTER (WHERE strategy_finish IS NULL AND has_text) AS unknown "
                      f"FROM {rows_table} WHERE annotation_set = $s", p).to_pylist()[0]
     finally:
         if windows:
             con.unregister("_realad_prompt_windows")
     n = texts.column("n").to_numpy().astype(np.int64)
-    frames = int(n.sum())
+    n_frames = int(n.sum())
     words = texts.column("words").to_numpy().astype(np.float64)
     empty = texts.column("empty").to_numpy(zero_copy_only=False).astype(bool)
     placeholder = texts.column("placeholder").to_numpy(zero_copy_only=False).astype(bool) & ~empty
@@ -200,9 +198,9 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
     dup = repeated & has_words
     near_any = (dup | near) & has_words
     collapse = {"distinct": int(has_words.sum()), "frames_with_text": int(n[has_words].sum()),
-                "top10_share": (sum(x["frames"] for x in top) / frames) if frames else None,
-                "top": top, "exact_duplicate_share": (int(n[dup].sum()) / frames) if frames else None,
-                "near_duplicate_share": (int(n[near_any].sum()) / frames) if frames else None,
+                "top10_share": (sum(x["frames"] for x in top) / n_frames) if n_frames else None,
+                "top": top, "exact_duplicate_share": (int(n[dup].sum()) / n_frames) if n_frames else None,
+                "near_duplicate_share": (int(n[near_any].sum()) / n_frames) if n_frames else None,
                 "near_threshold": THRESHOLD, "method": method}
 
     # examples: the worst of each kind
@@ -224,24 +222,31 @@ def health(st: Store, rows_table: str, set_id: str, *, prompt: str | None = None
     # keys: one more scan of the rows table for the flagged texts and the cut answers
     text_flags = {"empty": empty, "placeholder": placeholder, "prompt_copy": copy, "loop": loop, "short": short,
                   "long": long, "near_duplicate": near_any}
-    ids = texts.column("text_id").combine_chunks()
-    masks = {r: ids.filter(pa.array(m)) for r, m in text_flags.items() if m.any()}
+    counts = {r: int(n[m].sum()) for r, m in text_flags.items()} | {"truncated": int(cut["final"])}
     flagged: dict[str, pa.Array] = {}
-    wanted = pa.concat_arrays(list(masks.values())) if masks else pa.array([], ids.type)
-    con.register("_realad_flagged_texts", pa.table({"text_id": wanted}))
-    try:
-        hits = st.sql(f"SELECT key, text_id, strategy_finish = 'length' AS cut FROM {rows_table} "
-                      f"WHERE annotation_set = $s AND (text_id IN (SELECT text_id FROM _realad_flagged_texts) "
-                      "OR strategy_finish = 'length') ORDER BY key", p)
-    finally:
-        con.unregister("_realad_flagged_texts")
-    for reason, tid in masks.items():
-        flagged[reason] = hits.column("key").filter(pc.is_in(hits.column("text_id"), value_set=tid)).combine_chunks()
-    flagged["truncated"] = hits.column("key").filter(pc.fill_null(hits.column("cut"), False)).combine_chunks()
+    if frames:
+        ids = texts.column("text_id").combine_chunks()
+        masks = {r: ids.filter(pa.array(m)) for r, m in text_flags.items() if m.any()}
+        wanted = pa.concat_arrays(list(masks.values())) if masks else pa.array([], ids.type)
+        con.register("_realad_flagged_texts", pa.table({"text_id": wanted}))
+        try:
+            hits = st.sql(f"SELECT key, text_id, strategy_finish = 'length' AS cut, shard, shard_row FROM {rows_table} "
+                          f"WHERE annotation_set = $s AND (text_id IN (SELECT text_id FROM _realad_flagged_texts) "
+                          "OR strategy_finish = 'length')", p)
+            hits = hits.take(pa.array(storage_order(hits)))
+        finally:
+            con.unregister("_realad_flagged_texts")
+        for reason, tid in masks.items():
+            flagged[reason] = hits.column("key").filter(pc.is_in(hits.column("text_id"), value_set=tid)).combine_chunks()
+        flagged["truncated"] = hits.column("key").filter(pc.fill_null(hits.column("cut"), False)).combine_chunks()
+        cut_keys = flagged["truncated"][:EXAMPLES].to_pylist()
+    else:
+        cut_keys = st.sql(f"SELECT key FROM {rows_table} WHERE annotation_set = $s AND strategy_finish = 'length' "
+                          f"ORDER BY shard, shard_row LIMIT {EXAMPLES}", p).column("key").to_pylist()
     truncated = {"final": int(cut["final"]), "any_attempt": int(cut["any_attempt"]), "unknown": int(cut["unknown"])}
-    examples["truncated"] = [{"key": k} for k in flagged["truncated"][:EXAMPLES].to_pylist()]
-    return Health(frames, int(n[empty].sum()), int(n[placeholder].sum()), int(n[copy].sum()), length,
-                  int(n[loop].sum()), truncated, collapse, examples, flagged)
+    examples["truncated"] = [{"key": k} for k in cut_keys]
+    return Health(n_frames, int(n[empty].sum()), int(n[placeholder].sum()), int(n[copy].sum()), length,
+                  int(n[loop].sum()), truncated, collapse, examples, flagged, counts)
 
 
 def _top_ngram(text: str | None, size: int = 4) -> dict[str, Any]:

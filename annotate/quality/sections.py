@@ -15,9 +15,9 @@ from annotate.quality.contradictions import Contradictions, contradictions
 from annotate.quality.flicker import Flicker, flicker
 from annotate.quality.grounding import Boxes, Grounding, grounding
 from annotate.quality.health import Health, health
+from annotate.quality.rows import QualityRows
 from schemas import CATEGORIES
 from schemas.errors import RealadError
-from store import Store
 
 #: The quality sections, in the order they are printed after the agreement table.
 SECTIONS: tuple[str, ...] = ("health", "contradictions", "flicker", "grounding")
@@ -166,16 +166,18 @@ def prompt_text(info: dict[str, Any]) -> str | None:
     return p.text if p.sha256 == info.get("strategy_prompt_sha256") else None
 
 
-def set_quality(st: Store, rows_table: str, set_id: str, info: dict[str, Any], sections: Sequence[str], *,
-                reference: bool = False, boxes: Boxes | None = None, embeddings: bool = True) -> SetQuality:
-    """The asked ``sections`` of one set, from a rows table (``realad eval`` passes the one it joined)."""
+def set_quality(rows: QualityRows, set_id: str, info: dict[str, Any], sections: Sequence[str], *,
+                reference: bool = False, boxes: Boxes | None = None, embeddings: bool = True,
+                frames: bool = True) -> SetQuality:
+    """The asked ``sections`` of one set, from a rows table (``realad eval`` passes the one it joined);
+    ``frames=False``: counts and examples, not every flagged frame (what the text output needs)."""
     q = SetQuality(set_id, info)
     if "health" in sections:
-        q.health = health(st, rows_table, set_id, prompt=prompt_text(info), embeddings=embeddings)
+        q.health = health(rows, set_id, prompt=prompt_text(info), embeddings=embeddings, frames=frames)
     if "contradictions" in sections:
-        q.contradictions = contradictions(st, rows_table, set_id)
+        q.contradictions = contradictions(rows, set_id, frames=frames)
     if "flicker" in sections:
-        fl = flicker(st, rows_table, set_id, reference=reference)
+        fl = flicker(rows, set_id, reference=reference, frames=frames)
         if fl.ordered:
             q.flicker = fl
         else:
@@ -185,7 +187,7 @@ def set_quality(st: Store, rows_table: str, set_id: str, info: dict[str, Any], s
         if boxes is None:
             q.skipped["grounding"] = "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes"
         else:
-            q.grounding = grounding(st, rows_table, set_id, boxes)
+            q.grounding = grounding(rows, set_id, boxes)
     return q
 
 
