@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from annotate.quality.lexicon import read_commands
 from annotate.quality.rows import QualityRows, storage_order
@@ -72,13 +71,14 @@ def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Co
     st, p = rows.st, {"s": set_id}
     cats = ", ".join(CATEGORIES)
     texts = dict(zip(*st.sql(f"SELECT text_id, t FROM {rows.texts(set_id)}").to_pydict().values()))
-    combos = st.sql(f"SELECT text_id, {cats}, count(*) AS n FROM {rows.table} "
+    combos = st.sql(f"SELECT text_id, {cats}, count(*) AS n, min(key) AS k FROM {rows.table} "
                     f"WHERE annotation_set = $s AND command_valid GROUP BY ALL ORDER BY ALL", p).to_pylist()
     readings: dict[int, Any] = {}
     stats = {c: {"read": 0, "contradicting": 0} for c in CATEGORIES}
     rules: list[dict[str, Any]] = []
     bad: dict[str, list[dict[str, Any]]] = {c: [] for c in CATEGORIES}  # (text_id, option) that contradict
-    seen: set[tuple[int, str, str]] = set()
+    seen_rule: dict[tuple[int, str, str], int] = {}  # (text, category, option) -> its rule
+    first: dict[str, list[tuple[str, str, int]]] = {c: [] for c in CATEGORIES}  # smallest key of each combination
     commanded = mixed = 0
     for c in combos:
         commanded += c["n"]
@@ -93,12 +93,13 @@ def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Co
             stats[cat]["read"] += c["n"]
             if r.contradicts(cat, c[cat]):
                 stats[cat]["contradicting"] += c["n"]
-                if (c["text_id"], cat, c[cat]) not in seen:
-                    seen.add((c["text_id"], cat, c[cat]))
+                if (c["text_id"], cat, c[cat]) not in seen_rule:
+                    seen_rule[(c["text_id"], cat, c[cat])] = len(rules)
                     kind, opts = verdicts[cat]
                     rules.append({"verdict": kind, "options": sorted(opts), "cues": "; ".join(
                         f"{name} ({mode})" for name, mode in r.cues if mode in ("asserted", "negated"))})
                     bad[cat].append({"text_id": c["text_id"], "option": c[cat], "rule": len(rules) - 1})
+                first[cat].append((c["k"], c[cat], seen_rule[(c["text_id"], cat, c[cat])]))
     for cat in CATEGORIES:
         s_ = stats[cat]
         s_["rate"] = s_["contradicting"] / s_["read"] if s_["read"] else None
@@ -106,7 +107,7 @@ def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Co
     parts = []
     con = st.connection()
     for cat in CATEGORIES:
-        if not bad[cat]:
+        if not bad[cat] or not frames:  # without frames: the examples are the combinations' smallest keys
             continue
         name = f"_realad_contradicting_{cat}"
         con.register(name, pa.Table.from_pylist(bad[cat]))
@@ -123,11 +124,14 @@ def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Co
         both = pa.concat_tables(parts)
         order = storage_order(both, both.column("o").to_numpy())
         listed = both.select(["key", "category", "command", "rule"]).take(pa.array(order)).cast(_FRAMES_SCHEMA)
-    result = Contradictions(commanded, stats, listed if frames else _FRAMES_SCHEMA.empty_table(), rules, mixed)
-    for cat in CATEGORIES:
-        of_cat = listed.filter(pc.equal(listed.column("category"), cat))
+    result = Contradictions(commanded, stats, listed, rules, mixed)
+    for cat in CATEGORIES:  # examples: the smallest keys of the contradicting (strategy, command) pairs
+        picked = sorted(first[cat])[:EXAMPLES]
+        of_cat = pa.table({"key": [k for k, _, _ in picked], "category": [cat] * len(picked),
+                           "command": [o for _, o, _ in picked], "rule": [r for _, _, r in picked]},
+                          schema=_FRAMES_SCHEMA)
         if of_cat.num_rows:
-            result.examples[cat] = result.rows(of_cat.slice(0, EXAMPLES))
+            result.examples[cat] = result.rows(of_cat)
     examples = result.examples
     shown = sorted({e["key"] for exs in examples.values() for e in exs})
     if shown:  # the strategy of each example, for these few keys only

@@ -77,8 +77,11 @@ def flicker(rows: QualityRows, set_id: str, *, reference: bool = False, frames: 
     n = t.num_rows
     scene, ord_ = t.column("scene").to_numpy(), t.column("ord").to_numpy()
     sh, srow = t.column("sh").to_numpy(), t.column("shard_row").to_numpy()
-    order = np.lexsort((srow, sh, ord_, scene))  # by scene, then time (equal times: by where they are stored)
-    sc = scene[order]
+    order = np.lexsort((ord_, scene))  # by scene, then time
+    sc, od = scene[order], ord_[order]
+    if n > 1 and ((sc[1:] == sc[:-1]) & (od[1:] == od[:-1])).any():  # equal times: by where they are stored
+        order = np.lexsort((srow, sh, ord_, scene))
+        sc = scene[order]
     same = sc[1:] == sc[:-1]  # (i, i+1) in one scene
     same3 = same[1:] & same[:-1]  # (i, i+1, i+2) in one scene
 

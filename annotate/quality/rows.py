@@ -1,9 +1,10 @@
 """The rows every quality figure reads: one pass over a store, kept in a DuckDB temp table.
 
-The ``annotations`` view's newest-wins window is what costs on a large store (about 20 s for 2M
-rows here), so it is paid once, and only for light columns: the long ones (the strategy text,
-hashed; the meta JSON) are read in a window-free scan of the same rows and joined by where each
-row is stored (``shard``, ``shard_row``), which keeps them out of the window's sort.
+The ``annotations`` view's newest-wins window is what costs on a large store (its sort carries
+every column asked for through it), so it is asked for one thing only: where the shadowed rows
+are (``shard``, ``shard_row``; few, usually none). The rows table is then one window-free scan of
+``annotations_all`` without those rows: the same current rows, at a fraction of the cost (measured
+here on 2M rows: 4.4 s of CPU against 8.7 s through the window).
 :class:`QualityRows` materialises, for the evaluated sets, the columns of :data:`ROW_COLUMNS` (plus the reference's, when ``realad eval`` joins one), and each
 figure family (health, contradictions, flicker, grounding) is then a GROUP BY or a window over
 that table; its text work is done once per *distinct* strategy (``text_id``, a 64-bit hash of the
@@ -39,25 +40,19 @@ ROW_COLUMNS: tuple[str, ...] = ("annotation_set", "key", "source", "text_id", "h
                                 "strategy_cut", "shard", "shard_row")
 
 
-def row_select(alias: str = "a", heavy: str = "h") -> str:
-    """The SELECT list of :data:`ROW_COLUMNS`: the light columns from the current rows aliased ``alias``,
-    the heavy ones (:data:`HEAVY_SELECT`) from ``heavy``."""
-    a, h = alias, heavy
+def row_select(alias: str = "a") -> str:
+    """The SELECT list of :data:`ROW_COLUMNS` over rows of ``annotations_all`` aliased ``alias``, whose
+    meta was read once into ``{alias}._m`` (:data:`META_PATHS`)."""
+    a = alias
     cats = ", ".join(f"CASE WHEN {a}.command_valid THEN {a}.{c}::VARCHAR END AS {c}" for c in CATEGORIES)
-    scene = f"coalesce({h}._m[1], {h}._m[2])"
+    scene = f"coalesce({a}._m[1], {a}._m[2])"
     return (f"{a}.annotation_set::VARCHAR AS annotation_set, {a}.key, {a}.source::VARCHAR AS source, "
-            f"{h}.text_id, {h}.has_text, {a}.strategy_valid, {a}.command_valid, {cats}, "
+            f"(hash({a}.strategy_text) >> 1)::BIGINT AS text_id, {a}.strategy_text IS NOT NULL AS has_text, "
+            f"{a}.strategy_valid, {a}.command_valid, {cats}, "
             f"CASE WHEN {scene} IS NOT NULL THEN (hash({scene}) >> 1)::BIGINT END AS scene, "
-            f"TRY_CAST(coalesce({h}._m[3], {h}._m[4]) AS BIGINT) AS ord, {h}.strategy_finish, {h}.command_finish, "
-            f"{h}.strategy_cut, {a}.shard, {a}.shard_row")
-
-
-#: What is read from every stored row without the newest-wins window (long texts and JSON would
-#: otherwise travel through its sort): joined to the current rows by where they are stored.
-HEAVY_SELECT = ("shard, shard_row, (hash(strategy_text) >> 1)::BIGINT AS text_id, strategy_text IS NOT NULL AS has_text, "
-                "json_extract_string(meta, [{paths}]) AS _m, strategy_finish[-1] AS strategy_finish, "
-                "command_finish[-1] AS command_finish, len(list_filter(strategy_finish, lambda f: f = 'length')) "
-                "AS strategy_cut")
+            f"TRY_CAST(coalesce({a}._m[3], {a}._m[4]) AS BIGINT) AS ord, {a}.strategy_finish[-1] AS strategy_finish, "
+            f"{a}.command_finish[-1] AS command_finish, "
+            f"len(list_filter({a}.strategy_finish, lambda f: f = 'length')) AS strategy_cut, {a}.shard, {a}.shard_row")
 
 
 def storage_order(table: pa.Table, *also: np.ndarray) -> np.ndarray:
@@ -70,8 +65,9 @@ def storage_order(table: pa.Table, *also: np.ndarray) -> np.ndarray:
     return np.lexsort((*reversed(also), table.column("shard_row").to_numpy(), rank))
 
 
-#: The columns of the current rows (through the newest-wins window) the rows table takes.
-_LIGHT_COLUMNS = ("annotation_set", "key", "source", "strategy_valid", "command_valid", *CATEGORIES, "shard", "shard_row")
+#: The columns of ``annotations_all`` the rows table is made of.
+_SOURCE_COLUMNS = ("annotation_set", "key", "source", "strategy_text", "strategy_valid", "command_valid", *CATEGORIES,
+                   "meta", "strategy_finish", "command_finish", "shard", "shard_row")
 
 #: What ``meta`` says of a frame's place in time: nuScenes scene and timestamp, Bench2Drive clip and frame.
 META_PATHS = ("$.scene_token", "$.clip", "$.timestamp", "$.frame_idx")
@@ -90,13 +86,18 @@ class QualityRows:
         self.table = f"_realad_quality_rows_{next(_COUNTER)}"
         self._texts: dict[str, str] = {}
         paths = ", ".join(f"'{p}'" for p in META_PATHS)
-        light = ", ".join(_LIGHT_COLUMNS)
-        heavy = HEAVY_SELECT.format(paths=paths)
+        self._shadowed = f"{self.table}_shadowed"
+        every = set(self.ids) >= {s["id"] for s in st.annotation_sets()}  # no set filter: it costs a scan its pruning
+        sets, params = ("TRUE", None) if every else ("list_contains($ids, annotation_set)", {"ids": self.ids})
+        # the newest-wins window, for where the shadowed rows are (few, usually none): only this needs it
+        st.execute(f"CREATE OR REPLACE TEMP TABLE {self._shadowed} AS SELECT shard, shard_row FROM annotations_all "
+                   f"WHERE shadowed AND {sets}", params)
+        cols = ", ".join(_SOURCE_COLUMNS)  # never `shadowed`: naming it would bring the window back
         st.execute(f"CREATE OR REPLACE TEMP TABLE {self.table} AS SELECT {row_select()}"
-                   f"{', ' + extra if extra else ''} FROM (SELECT {light} FROM annotations_all "
-                   "WHERE NOT shadowed AND list_contains($ids, annotation_set)) AS a "
-                   f"JOIN (SELECT {heavy} FROM annotations_all WHERE list_contains($ids, annotation_set)) AS h "
-                   f"ON a.shard = h.shard AND a.shard_row = h.shard_row {joins}", {"ids": self.ids})
+                   f"{', ' + extra if extra else ''} FROM (SELECT {cols}, json_extract_string(meta, [{paths}]) AS _m "
+                   f"FROM annotations_all AS x WHERE {sets} AND NOT EXISTS "
+                   f"(SELECT 1 FROM {self._shadowed} AS s WHERE s.shard = x.shard AND s.shard_row = x.shard_row)) AS a "
+                   f"{joins}", params)
 
     def texts(self, set_id: str) -> str:
         """A temp table of the set's distinct strategies: ``text_id``, ``t`` (the text), ``n`` (frames),
@@ -115,9 +116,8 @@ class QualityRows:
         return self._texts[set_id]
 
     def close(self) -> None:
-        for name in self._texts.values():
+        for name in [*self._texts.values(), self._shadowed, self.table]:
             self.st.execute(f"DROP TABLE IF EXISTS {name}")
-        self.st.execute(f"DROP TABLE IF EXISTS {self.table}")
 
 
 __all__ = ["ROW_COLUMNS", "QualityRows", "row_select", "storage_order"]

@@ -1,0 +1,31 @@
+"""The quality rows table (annotate.quality.rows) holds exactly the current rows: a key annotated again is
+read from its newest row only, as the `annotations` view gives it, though the table is built without the
+view's window over every column."""
+from __future__ import annotations
+
+import datetime as dt
+from contextlib import closing
+
+from store_rows import ENCODER, make_rows
+
+from annotate.quality.rows import QualityRows
+from schemas import rows_to_table
+from store import StoreWriter, open_store
+
+
+def test_the_rows_table_is_the_current_rows(tmp_path):
+    keys = [f"k{i:02d}" for i in range(10)]
+    w = StoreWriter(tmp_path / "s", embedding_dim=8, encoder_id=ENCODER, run_id="r")
+    old = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
+    w.write(rows_to_table(make_rows(keys, 8, created_at=old), 8, ENCODER))
+    newer = make_rows(keys[:3], 8, salt="again", created_at=old + dt.timedelta(days=1))  # three keys annotated again
+    w.write(rows_to_table(newer, 8, ENCODER))
+    with open_store(tmp_path / "s") as st:
+        sid = st.annotation_sets()[0]["id"]
+        want = st.sql("SELECT key, (hash(strategy_text) >> 1)::BIGINT AS t, direction::VARCHAR AS d "
+                      "FROM annotations ORDER BY key").to_pylist()
+        with closing(QualityRows(st, [sid])) as rows:
+            got = st.sql(f"SELECT key, text_id AS t, direction AS d FROM {rows.table} ORDER BY key").to_pylist()
+            texts = st.sql(f"SELECT t FROM {rows.texts(sid)} ORDER BY t").column("t").to_pylist()
+    assert got == want and len(got) == 10
+    assert sum("again" in t for t in texts) == 3 and len(texts) == 10
