@@ -14,7 +14,9 @@ frames in order; strategies are bench.store's (64 distinct texts per 100k rows: 
 Ours: :func:`annotate.evaluate.evaluate` from an open store, agreement only (``--section
 agreement``: every figure, confusion matrices and the sorted disagreement list), then with every
 section there is data for (health with its near-duplicate search, contradictions, flicker), back to
-back on the same open store: their ratio is the cost of the quality figures. Baseline, what one writes by hand: the same rows through
+back on the same open store: their ratio (wall and CPU time; the machine may be shared) is the cost
+of the quality figures, as ``realad eval`` prints them and with every flagged frame listed
+(``--json``). Baseline, what one writes by hand: the same rows through
 ``Store.sql(...).to_pandas()``, a pandas merge with the reference, options as integer codes, scikit-learn's
 ``confusion_matrix``, ``f1_score(average="macro")`` and ``cohen_kappa_score`` per category, and the
 disagreements filtered and sorted in pandas. Both must give the same figures (checked here).
@@ -122,9 +124,15 @@ def main() -> None:
             t = time.perf_counter()
             report = evaluate(st, ref, sections=["agreement"])
             t_ours = time.perf_counter() - t
-            t = time.perf_counter()
-            full = evaluate(st, ref)
-            t_full = time.perf_counter() - t
+            t, c = time.perf_counter(), time.process_time()
+            evaluate(st, ref, sections=["agreement"])
+            t_agree, c_agree = time.perf_counter() - t, time.process_time() - c
+            t, c = time.perf_counter(), time.process_time()
+            full = evaluate(st, ref, frames=False)  # what `realad eval` prints
+            t_full, c_full = time.perf_counter() - t, time.process_time() - c
+            t, c = time.perf_counter(), time.process_time()
+            evaluate(st, ref)  # --json: every flagged frame listed
+            t_json, c_json = time.perf_counter() - t, time.process_time() - c
         (s,) = report.sets
         for cat in CATS:
             f = s.categories[cat].figures
@@ -141,10 +149,13 @@ def main() -> None:
         (q,) = full.sets
         assert q.categories["direction"].figures.agreement == s.categories["direction"].figures.agreement
         h, c, fl = q.quality.health, q.quality.contradictions, q.quality.flicker
-        print(f"realad eval with the quality sections (health, contradictions, flicker): {t_full:.2f} s = "
-              f"{t_full / t_ours:.2f}x agreement alone; {h.collapse['distinct']:,} distinct strategies "
-              f"(near-duplicates: {h.collapse['method']}), {sum(v['read'] for v in c.categories.values()):,} "
-              f"category verdicts read, {fl.ordered:,} frames in {fl.scenes:,} scenes for flicker")
+        print(f"realad eval with the quality sections (health, contradictions, flicker), back to back with agreement "
+              f"alone ({t_agree:.2f} s, {c_agree:.2f} s CPU): {t_full:.2f} s = {t_full / t_agree:.2f}x "
+              f"({c_full:.2f} s CPU = {c_full / c_agree:.2f}x); with every flagged frame listed (--json) {t_json:.2f} s "
+              f"= {t_json / t_agree:.2f}x ({c_json / c_agree:.2f}x CPU)")
+        print(f"  {h.collapse['distinct']:,} distinct strategies (near-duplicates: {h.collapse['method']}), "
+              f"{c.count:,} contradicting (frame, category) pairs, {fl.count:,} A->B->A in {fl.ordered:,} frames of "
+              f"{fl.scenes:,} scenes (random commands: far more than a real store flags)")
 
 
 if __name__ == "__main__":
