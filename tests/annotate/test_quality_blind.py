@@ -14,6 +14,8 @@ from annotate.demo.run import write_demo_dataset
 from annotate.engine import AnnotateConfig, run_annotate
 from store import open_store
 
+pytestmark = pytest.mark.slow  # runs the demo model over a demo dataset twice (frame and blank)
+
 
 def _realad(*args):
     return CliRunner().invoke(app, [str(a) for a in args])

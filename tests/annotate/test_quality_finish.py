@@ -13,6 +13,8 @@ from annotate.backends.openai import _content
 from annotate.demo import scenes
 from prompts import load_prompt
 
+pytestmark = pytest.mark.slow  # loads the demo model twice
+
 
 @pytest.fixture(scope="module")
 def demo_image():
