@@ -1,8 +1,8 @@
-"""The cue lexicon (annotate.quality.lexicon) on hand-labelled sentences: precision and recall.
-
-The figures printed here are the ones docs/quality.md states (a test there keeps them equal).
-"""
+"""The cue lexicon (annotate.quality.lexicon) on hand-labelled sentences: precision and recall, and
+the same figures in docs/quality.md's table."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 from quality_sentences import DEV, HELDOUT
@@ -79,3 +79,12 @@ def test_negation_hedge_and_mixed(sentence, expected_verdicts):
 ])
 def test_object_mentions(sentence, objects):
     assert read_objects(sentence) == objects
+
+
+def test_docs_quality_md_states_these_figures():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "quality.md").read_text()
+    table = doc.split("<!-- quality:lexicon -->\n")[1].split("\n\n")[0]
+    for name, entries in (("dev", DEV), ("held-out", HELDOUT)):
+        p, r, tp, fp, fn = scores(entries)
+        row = next(ln for ln in table.splitlines() if ln.startswith(f"| {name}"))
+        assert row.split("|")[2:6] == [f" {len(entries)} ", f" {tp + fn} ", f" {p:.3f} ", f" {r:.3f} "], row

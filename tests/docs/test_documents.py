@@ -62,10 +62,16 @@ def code_blocks(text: str, lang: str) -> list[str]:
     return re.findall(rf"```{lang}\n(.*?)```", text, flags=re.S)
 
 
+#: A bash block right after this marker is run by the test it names (its commands need what that test
+#: makes first, e.g. a `realad demo` folder), not here.
+RUN_BY = re.compile(r"<!-- run by (\S+) -->\n```bash\n.*?```", flags=re.S)
+
+
 def command_lines(text: str) -> list[str]:
-    """Command lines of a document's bash blocks (continuations joined, comments dropped)."""
+    """Command lines of a document's bash blocks (continuations joined, comments dropped), except the
+    blocks another test runs (:data:`RUN_BY`)."""
     out = []
-    for block in code_blocks(text, "bash"):
+    for block in code_blocks(RUN_BY.sub("", text), "bash"):
         for line in block.replace("\\\n", " ").splitlines():
             line = re.sub(r"\s+#.*$", "", line).strip()
             if line and not line.startswith("#"):
@@ -106,6 +112,10 @@ def test_documents_with_a_runner_of_their_own_have_it():
     for doc, runners in OWN_RUNNER.items():
         for runner in runners:
             assert (REPO / runner).is_file() and doc in (REPO / runner).read_text(), (doc, runner)
+    for doc in ALL_DOCS:  # and the blocks run by a test of their own
+        for runner in re.findall(r"<!-- run by (\S+) -->", doc_text(doc)):
+            name = str(doc.relative_to(REPO))
+            assert (REPO / runner).is_file() and name in (REPO / runner).read_text(), (name, runner)
 
 
 @pytest.mark.parametrize("doc", ALL_DOCS, ids=ALL_IDS)
