@@ -109,5 +109,6 @@ def write_plots(report: EvalReport, out_dir: str | os.PathLike) -> list[Path]:
         for cat, r in s.categories.items():
             if r.compared:
                 written.append(_confusion_png(s, cat, rows_are, out / f"{name}_{cat}_confusion.png"))
-        written.append(_bars_png(s, out / f"{name}_categories.png"))
+        if s.categories:  # a set with no agreement figures (no reference) has no chart to draw
+            written.append(_bars_png(s, out / f"{name}_categories.png"))
     return written

@@ -75,24 +75,17 @@ class Boxes:
     source: str
 
 
-def _keep(tokens: set[str]):
-    def hook(record: dict):
-        tok = record.get("token")
-        return record if tok in tokens or "token" not in record else None
-    return hook
-
-
 def nuscenes_boxes(root: str | os.PathLike, version: str = "v1.0-mini", keys: Iterable[str] | None = None) -> Boxes:
     """The detection-class boxes of every sample (or of ``keys``) with where they stand from CAM_FRONT."""
     from annotate.reference import quaternion_matrix
-    from annotate.sources.nuscenes import CHANNEL, NuScenesSource
+    from annotate.sources.nuscenes import CHANNEL, NuScenesSource, keep_tokens
 
     src = NuScenesSource(root, version=version)
     fronts = src.key_frames((CHANNEL,))[CHANNEL]
     if keys is not None:
         wanted = set(keys)
         fronts = {k: v for k, v in fronts.items() if k in wanted}
-    poses = {p["token"]: p for p in src.load_table("ego_pose", _keep({r["ego_pose_token"] for r in fronts.values()}))
+    poses = {p["token"]: p for p in src.load_table("ego_pose", keep_tokens({r["ego_pose_token"] for r in fronts.values()}))
              if isinstance(p, dict) and "token" in p}
     cams = {c["token"]: c for c in src.load_table("calibrated_sensor")}
     classes = {c["token"]: detection_class(c.get("name", "")) for c in src.load_table("category")}

@@ -28,7 +28,7 @@ from annotate.reference.rules import (
     speed_profile_figures,
 )
 from annotate.sources import open_source
-from annotate.sources.nuscenes import CHANNEL
+from annotate.sources.nuscenes import CHANNEL, keep_tokens
 
 
 # -- nuScenes ----------------------------------------------------------------------------------------
@@ -70,7 +70,7 @@ def nuscenes_rows(src, rules: Rules) -> list[dict[str, Any]]:
     needed_poses = {r[lidar].get("ego_pose_token") for _, _, r in walked if lidar in r}
     needed_cs = {r[lidar].get("calibrated_sensor_token") for _, _, r in walked if lidar in r}
     # records that are not objects with a token cannot be looked up: they end up "not in the table"
-    poses = {p["token"]: p for p in src.load_table("ego_pose", _keep_tokens(needed_poses))
+    poses = {p["token"]: p for p in src.load_table("ego_pose", keep_tokens(needed_poses))
              if isinstance(p, dict) and p.get("token") is not None}
     calibrations = {c["token"]: c for c in src.load_table("calibrated_sensor")
                     if isinstance(c, dict) and c.get("token") in needed_cs}
@@ -112,13 +112,6 @@ def nuscenes_rows(src, rules: Rules) -> list[dict[str, Any]]:
                 continue
             rows.append(_nuscenes_row(frame.key, chain, i, rules))
     return rows
-
-
-def _keep_tokens(tokens: set[str]):
-    def hook(record: dict):
-        tok = record.get("token")
-        return record if tok in tokens or "token" not in record else None
-    return hook
 
 
 def _nuscenes_row(key: str, chain: list, i: int, rules: Rules) -> dict[str, Any]:

@@ -197,6 +197,16 @@ class NuScenesSource(Source):
                 yield frame
 
 
+def keep_tokens(tokens: set[str]) -> Callable[[dict], Any]:
+    """An ``object_hook`` for :meth:`NuScenesSource.load_table` that keeps only the records whose token
+    is in ``tokens`` (nested objects, which have no token, are kept): a big table (``ego_pose``) is
+    parsed without holding what is not needed."""
+    def hook(record: dict):
+        tok = record.get("token")
+        return record if tok in tokens or "token" not in record else None
+    return hook
+
+
 def find_versions(root: Path) -> list[str]:
     """Names of the folders under ``root`` that hold nuScenes tables (a ``sample.json``), sorted."""
     if not root.is_dir():
