@@ -101,9 +101,7 @@ class Health:
 
 
 def _weighted_percentiles(values: np.ndarray, weights: np.ndarray, qs: tuple[float, ...]) -> list[float]:
-    """Percentiles (nearest rank) of ``values`` each counted ``weights`` times."""
-    if weights.sum() == 0:
-        return [float("nan")] * len(qs)
+    """Percentiles (nearest rank) of ``values`` each counted ``weights`` times (``weights`` sum above 0)."""
     order = np.argsort(values, kind="stable")
     v, cum = values[order], np.cumsum(weights[order])
     total = cum[-1]
@@ -160,15 +158,20 @@ def health(rows: QualityRows, set_id: str, *, prompt: str | None = None, embeddi
     rep4 = texts.column("rep4").to_numpy().astype(np.float64)
     loop = rep4 >= LOOP_REPEAT_SHARE
     has_words = ~empty
-    pcts = _weighted_percentiles(words[has_words], n[has_words], (0, 5, 25, 50, 75, 95, 100))
-    q1, q3 = pcts[2], pcts[4]
-    iqr = max(q3 - q1, MIN_IQR_WORDS)
-    low, high = q1 - FENCE_IQRS * iqr, q3 + FENCE_IQRS * iqr
+    if n[has_words].sum():
+        pcts = _weighted_percentiles(words[has_words], n[has_words], (0, 5, 25, 50, 75, 95, 100))
+        q1, q3 = pcts[2], pcts[4]
+        iqr = max(q3 - q1, MIN_IQR_WORDS)
+        low, high = q1 - FENCE_IQRS * iqr, q3 + FENCE_IQRS * iqr
+        mean = float((words[has_words] * n[has_words]).sum() / n[has_words].sum())
+    else:  # no text at all: no length (None, not NaN: the figures are JSON)
+        pcts, low, high, mean = [None] * 7, -np.inf, np.inf, None
     short = has_words & (words < low)
     long = has_words & (words > high)
-    length = {"min": pcts[0], "p5": pcts[1], "p25": q1, "median": pcts[3], "p75": q3, "p95": pcts[5], "max": pcts[6],
-              "mean": float((words[has_words] * n[has_words]).sum() / max(1, n[has_words].sum())),
-              "low_fence": low, "high_fence": high, "short": int(n[short].sum()), "long": int(n[long].sum())}
+    length = {"min": pcts[0], "p5": pcts[1], "p25": pcts[2], "median": pcts[3], "p75": pcts[4], "p95": pcts[5],
+              "max": pcts[6], "mean": mean, "low_fence": low if pcts[0] is not None else None,
+              "high_fence": high if pcts[0] is not None else None, "short": int(n[short].sum()),
+              "long": int(n[long].sum())}
 
     # template collapse
     order = np.argsort(-n, kind="stable")

@@ -29,3 +29,16 @@ def test_the_rows_table_is_the_current_rows(tmp_path):
             texts = st.sql(f"SELECT t FROM {rows.texts(sid)} ORDER BY t").column("t").to_pylist()
     assert got == want and len(got) == 10
     assert sum("again" in t for t in texts) == 3 and len(texts) == 10
+
+
+def test_a_set_with_no_strategy_text_at_all_has_health_as_plain_json(tmp_path):
+    import json
+
+    from annotate.evaluate import quality
+
+    w = StoreWriter(tmp_path / "s", embedding_dim=8, encoder_id=ENCODER, run_id="r")
+    w.write(rows_to_table(make_rows(["a", "b"], 8, invalid=["a", "b"]), 8, ENCODER))  # no answer text
+    q = quality(tmp_path / "s")
+    h = json.loads(json.dumps(q.to_dict(), allow_nan=False))["sets"][0]["quality"]["health"]
+    assert h["length"]["median"] is None and h["empty"]["count"] == 2
+    assert "strategy health (2 frames): empty 2" in q.to_text()
