@@ -22,6 +22,7 @@ from annotate.cli.common import (
     open_for_command,
     plain,
 )
+from annotate.quality import add_health, health_by_set
 from schemas import CATEGORIES, annotation_schema
 from store.compaction import compact
 from store.jsonout import dumps, plain_rows
@@ -98,8 +99,6 @@ def register(app: typer.Typer) -> None:
             st = open_for_command(store, skip_bad)
             stats = store_stats(st, top=top)
             if with_health:
-                from annotate.quality import add_health, health_by_set
-
                 add_health(stats, health_by_set(st), keys=False)  # figures and examples; eval --json lists every key
             typer.echo(json.dumps(stats, indent=1) if as_json else _format_stats(stats))
 

@@ -16,11 +16,12 @@ import pyarrow.compute as pc
 from annotate.evaluate.metrics import Paired, figures, mcnemar_p
 from annotate.evaluate.results import DISAGREEMENT_SCHEMA, CategoryReport, EvalReport, SetReport
 from annotate.quality.blind import blind_comparison
-from annotate.quality.grounding import Boxes
+from annotate.quality.grounding import Boxes, nuscenes_boxes
 from annotate.quality.rows import QualityRows
 from annotate.quality.sections import (
     NO_REFERENCE_SECTIONS,
     SECTIONS,
+    QualityError,
     SetQuality,
     blind_pairs,
     check_sections,
@@ -234,8 +235,6 @@ def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
 
 def _boxes_for(reference_info: dict[str, Any] | None, datasets: Sequence[str]) -> Boxes | None:
     """The nuScenes boxes of the dataset the reference was computed from, when its folder is here."""
-    from annotate.quality.grounding import nuscenes_boxes
-
     info = reference_info or {}
     root = info.get("root")
     if datasets != ["nuscenes"] or not root or not os.path.isdir(root):
@@ -351,9 +350,6 @@ def quality(store: str | os.PathLike | Store, set_id: str | None = None, *, sect
     set's and the blind baseline's agreements; ``dataset_root`` with ``source="nuscenes"`` adds
     grounding against its boxes (:func:`annotate.quality.grounding.nuscenes_boxes`).
     """
-    from annotate.quality import QualityError
-    from annotate.quality.grounding import nuscenes_boxes
-
     secs = [x for x in check_sections(sections) if x in SECTIONS]
     boxes = None
     if "grounding" in secs and dataset_root is not None:

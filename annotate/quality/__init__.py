@@ -23,8 +23,11 @@ reference, so agreement and quality cost one pass together. For notebooks, one c
 """
 from __future__ import annotations
 
+from contextlib import closing
 from typing import Any
 
+from annotate.quality.health import health
+from annotate.quality.rows import QualityRows
 from annotate.quality.sections import (
     ALL_SECTIONS,
     NO_REFERENCE_SECTIONS,
@@ -34,6 +37,7 @@ from annotate.quality.sections import (
     blind_pairs,
     blind_text,
     check_sections,
+    prompt_text,
     set_quality,
     set_text,
 )
@@ -42,12 +46,6 @@ from annotate.quality.sections import (
 def health_by_set(store: Any, *, embeddings: bool = True) -> dict[str, Any]:
     """The strategy health (:class:`~annotate.quality.health.Health`) of every set of an open store, from
     one pass over it: what ``realad stats`` adds to its figures."""
-    from contextlib import closing
-
-    from annotate.quality.health import health
-    from annotate.quality.rows import QualityRows
-    from annotate.quality.sections import prompt_text
-
     infos = {s["id"]: s for s in store.annotation_sets()}
     if not infos:
         return {}

@@ -38,6 +38,8 @@ import pyarrow as pa
 
 from annotate.quality.lexicon import DETECTION_CLASSES, MENTIONS, read_objects
 from annotate.quality.rows import QualityRows
+from annotate.reference import quaternion_matrix
+from annotate.sources.nuscenes import CHANNEL, NuScenesSource, keep_tokens
 
 #: nuScenes detection benchmark ranges (``detection_cvpr_2019`` config, ``class_range``), metres.
 CLASS_RANGE: dict[str, float] = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_vehicle": 50,
@@ -77,9 +79,6 @@ class Boxes:
 
 def nuscenes_boxes(root: str | os.PathLike, version: str = "v1.0-mini", keys: Iterable[str] | None = None) -> Boxes:
     """The detection-class boxes of every sample (or of ``keys``) with where they stand from CAM_FRONT."""
-    from annotate.reference import quaternion_matrix
-    from annotate.sources.nuscenes import CHANNEL, NuScenesSource, keep_tokens
-
     src = NuScenesSource(root, version=version)
     fronts = src.key_frames((CHANNEL,))[CHANNEL]
     if keys is not None:

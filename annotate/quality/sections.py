@@ -11,12 +11,13 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import prompts
 from annotate.quality.contradictions import Contradictions, contradictions
 from annotate.quality.flicker import Flicker, flicker
 from annotate.quality.grounding import Boxes, Grounding, grounding
 from annotate.quality.health import Health, health
 from annotate.quality.rows import QualityRows
-from schemas import CATEGORIES
+from schemas import CATEGORIES, SET_COLUMNS
 from schemas.errors import RealadError
 
 #: The quality sections, in the order they are printed after the agreement table.
@@ -157,8 +158,6 @@ def _short(text: str | None, width: int = 160) -> str:
 
 def prompt_text(info: dict[str, Any]) -> str | None:
     """The set's strategy prompt, when the registry holds the very text (same sha256)."""
-    import prompts
-
     try:
         p = prompts.load_prompt(info.get("strategy_prompt_id") or "")
     except prompts.PromptError:
@@ -193,8 +192,6 @@ def set_quality(rows: QualityRows, set_id: str, info: dict[str, Any], sections: 
 
 def blind_pairs(infos: dict[str, dict[str, Any]], ids: Sequence[str]) -> list[tuple[str, str]]:
     """(seeing set, blind set) pairs among ``ids``: a blank-image set and the frame set of the same identity."""
-    from schemas import SET_COLUMNS
-
     same = [c for c in SET_COLUMNS if c != "image_policy"]
     out = []
     for b in ids:
