@@ -1,0 +1,146 @@
+"""Strategy-command contradictions: frames whose four commands say otherwise than their own strategy.
+
+No reference is needed: the cue lexicon of :mod:`annotate.quality.lexicon` reads each distinct
+strategy once (what it asserts, negates or only hedges, per category); each distinct combination
+of (strategy, commands) is then judged, and the frames are counted from the rows table
+(:mod:`annotate.quality.rows`) in one GROUP BY.
+
+Per category:
+
+- ``read``: frames with a valid command whose strategy says something of the category (an asserted
+  or a negated cue);
+- ``contradicting``: of those, frames whose command the strategy rules out ("turn left at the
+  intersection" with RIGHT_TURN; "no need to brake" with EMERGENCY_BRAKE);
+- ``rate``: contradicting / read; ``rate_of_frames``: contradicting / frames with a valid command.
+
+Plus the frames listed in storage order (key, category, command, what the strategy allows or
+excludes, the cues read) and ``mixed``: frames whose strategy asserts two incompatible options of one category
+("slow down ... speed up"), which are never called contradicting.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import pyarrow as pa
+
+from annotate.quality.lexicon import read_commands
+from annotate.quality.rows import QualityRows, storage_order
+from schemas import CATEGORIES
+
+EXAMPLES = 5
+
+
+@dataclass
+class Contradictions:
+    """The figures of one set; ``frames`` lists every contradicting (key, category) with ``rule``, an
+    index into ``rules`` (what the strategy allows or excludes there, and the cues read)."""
+
+    commanded: int  # frames with a valid command
+    categories: dict[str, dict[str, Any]]
+    frames: pa.Table  # key, category, command, rule
+    rules: list[dict[str, Any]] = field(default_factory=list)  # verdict, options, cues
+    mixed: int = 0
+    examples: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+    def rows(self, table: pa.Table | None = None) -> list[dict[str, Any]]:
+        """Frames (all, or ``table``'s) as dicts: key, category, command, verdict, options, cues."""
+        t = self.frames if table is None else table
+        return [{k: v for k, v in r.items() if k != "rule"} | self.rules[r["rule"]] for r in t.to_pylist()]
+
+    @property
+    def count(self) -> int:
+        """(frame, category) pairs that contradict (``frames`` lists them when asked for)."""
+        return sum(v["contradicting"] for v in self.categories.values())
+
+    def to_dict(self, keys: bool = True) -> dict[str, Any]:
+        out = {"commanded": self.commanded, "categories": self.categories, "mixed": self.mixed,
+               "count": self.count, "examples": self.examples}
+        if keys and self.frames.num_rows == self.count:
+            out["frames"] = self.rows()
+        return out
+
+
+_FRAMES_SCHEMA = pa.schema([("key", pa.string()), ("category", pa.string()), ("command", pa.string()),
+                            ("rule", pa.int32())])
+
+
+def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Contradictions:
+    """The contradictions of ``set_id`` (see the module docstring); ``frames=False`` lists only the
+    examples, not every contradicting frame."""
+    st, p = rows.st, {"s": set_id}
+    cats = ", ".join(CATEGORIES)
+    texts = dict(zip(*st.sql(f"SELECT text_id, t FROM {rows.texts(set_id)}").to_pydict().values()))
+    combos = st.sql(f"SELECT text_id, {cats}, count(*) AS n, min(key) AS k FROM {rows.table} "
+                    f"WHERE annotation_set = $s AND command_valid GROUP BY ALL ORDER BY ALL", p).to_pylist()
+    readings: dict[int, Any] = {}
+    stats = {c: {"read": 0, "contradicting": 0} for c in CATEGORIES}
+    rules: list[dict[str, Any]] = []
+    bad: dict[str, list[dict[str, Any]]] = {c: [] for c in CATEGORIES}  # (text_id, option) that contradict
+    seen_rule: dict[tuple[int, str, str], int] = {}  # (text, category, option) -> its rule
+    first: dict[str, list[tuple[str, str, int]]] = {c: [] for c in CATEGORIES}  # smallest key of each combination
+    commanded = mixed = 0
+    for c in combos:
+        commanded += c["n"]
+        r = readings.get(c["text_id"])
+        if r is None:
+            r = readings[c["text_id"]] = read_commands(texts.get(c["text_id"]))
+        mixed += c["n"] if r.mixed else 0
+        verdicts = r.verdicts()
+        for cat in CATEGORIES:
+            if cat not in verdicts:
+                continue
+            stats[cat]["read"] += c["n"]
+            if r.contradicts(cat, c[cat]):
+                stats[cat]["contradicting"] += c["n"]
+                if (c["text_id"], cat, c[cat]) not in seen_rule:
+                    seen_rule[(c["text_id"], cat, c[cat])] = len(rules)
+                    kind, opts = verdicts[cat]
+                    rules.append({"verdict": kind, "options": sorted(opts), "cues": "; ".join(
+                        f"{name} ({mode})" for name, mode in r.cues if mode in ("asserted", "negated"))})
+                    bad[cat].append({"text_id": c["text_id"], "option": c[cat], "rule": len(rules) - 1})
+                first[cat].append((c["k"], c[cat], seen_rule[(c["text_id"], cat, c[cat])]))
+    for cat in CATEGORIES:
+        s_ = stats[cat]
+        s_["rate"] = s_["contradicting"] / s_["read"] if s_["read"] else None
+        s_["rate_of_frames"] = s_["contradicting"] / commanded if commanded else None
+    parts = []
+    con = st.connection()
+    for cat in CATEGORIES:
+        if not bad[cat] or not frames:  # without frames: the examples are the combinations' smallest keys
+            continue
+        name = f"_realad_contradicting_{cat}"
+        con.register(name, pa.Table.from_pylist(bad[cat]))
+        try:  # one join on (text, option) per category: a contradiction depends on nothing else
+            parts.append(st.sql(f"SELECT r.key, '{cat}' AS category, r.{cat} AS command, b.rule::INTEGER AS rule, "
+                                f"{CATEGORIES.index(cat)} AS o, r.shard, r.shard_row FROM {rows.table} AS r "
+                                f"JOIN {name} AS b ON r.text_id = b.text_id AND r.{cat} = b.option "
+                                "WHERE r.annotation_set = $s AND r.command_valid"
+                                + ("" if frames else f" ORDER BY r.shard, r.shard_row LIMIT {EXAMPLES}"), p))
+        finally:
+            con.unregister(name)
+    listed = _FRAMES_SCHEMA.empty_table()
+    if parts:  # in storage order, categories in canonical order
+        both = pa.concat_tables(parts)
+        order = storage_order(both, both.column("o").to_numpy())
+        listed = both.select(["key", "category", "command", "rule"]).take(pa.array(order)).cast(_FRAMES_SCHEMA)
+    result = Contradictions(commanded, stats, listed, rules, mixed)
+    for cat in CATEGORIES:  # examples: the smallest keys of the contradicting (strategy, command) pairs
+        picked = sorted(first[cat])[:EXAMPLES]
+        of_cat = pa.table({"key": [k for k, _, _ in picked], "category": [cat] * len(picked),
+                           "command": [o for _, o, _ in picked], "rule": [r for _, _, r in picked]},
+                          schema=_FRAMES_SCHEMA)
+        if of_cat.num_rows:
+            result.examples[cat] = result.rows(of_cat)
+    examples = result.examples
+    shown = sorted({e["key"] for exs in examples.values() for e in exs})
+    if shown:  # the strategy of each example, for these few keys only
+        text = dict(zip(*st.sql(f"SELECT key, text_id FROM {rows.table} WHERE annotation_set = $s "
+                                "AND list_contains($k, key)", {**p, "k": shown}).to_pydict().values()))
+        for exs in examples.values():
+            for e in exs:
+                e["strategy_text"] = texts.get(text.get(e["key"]))
+    return result
+
+
+__all__ = ["Contradictions", "contradictions"]
