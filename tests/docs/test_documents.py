@@ -31,9 +31,8 @@ README = REPO / "README.md"
 #: every document: the README, then docs/*.md by name
 ALL_DOCS = [README, *sorted((REPO / "docs").glob("*.md"))]
 #: documents run by a test of their own, as written there (in their own folder, with their own
-#: stand-ins: review.md runs after a demo and two reviewers at the page), so not again here
-OWN_RUNNER = {"docs/planner.md": ("tests/planner/test_docs.py", "tests/docs/test_planner_doc.py"),
-              "docs/review.md": ("tests/docs/test_review_doc.py",)}
+#: stand-ins), so not again here; parts of a document run elsewhere are marked by :data:`RUN_BY`
+OWN_RUNNER = {"docs/planner.md": ("tests/planner/test_docs.py", "tests/docs/test_planner_doc.py")}
 #: the documents whose commands and Python blocks this file runs
 DOCS = [d for d in ALL_DOCS if str(d.relative_to(REPO)) not in OWN_RUNNER]
 DOC_IDS = [str(d.relative_to(REPO)) for d in DOCS]
@@ -62,9 +61,9 @@ def code_blocks(text: str, lang: str) -> list[str]:
     return re.findall(rf"```{lang}\n(.*?)```", text, flags=re.S)
 
 
-#: A bash block right after this marker is run by the test it names (its commands need what that test
-#: makes first, e.g. a `realad demo` folder), not here.
-RUN_BY = re.compile(r"<!-- run by (\S+) -->\n```bash\n.*?```", flags=re.S)
+#: A bash or Python block right after this marker is run by the test it names (its commands need what
+#: that test makes first, e.g. a `realad demo` folder and reviewers at its page), not here.
+RUN_BY = re.compile(r"<!-- run by (\S+) -->\n```(?:bash|python)\n.*?```", flags=re.S)
 
 
 def command_lines(text: str) -> list[str]:
@@ -330,7 +329,7 @@ def snippet_store(user_files, tmp_path_factory):
 @pytest.mark.parametrize("doc", DOCS, ids=DOC_IDS)
 def test_every_python_block_runs(doc, user_files, snippet_store, tmp_path):
     """The dataloader / memory-buffer / reference / eval examples run against a store made by a real annotate run."""
-    for code in code_blocks(doc_text(doc), "python"):
+    for code in code_blocks(RUN_BY.sub("", doc_text(doc)), "python"):
         code = code.replace('"/data/realad-store"', repr(str(snippet_store)))
         code = code.replace('"/data/nuscenes"', repr(user_files["/data/nuscenes"]))
         env = dict(os.environ, HF_HUB_OFFLINE="1", REALAD_README_STORE=str(snippet_store))

@@ -1,6 +1,7 @@
-"""docs/review.md, run as a user would: the demo, the review page, two reviewers at it (keyboard only, in
-Debian's Chromium), then every `realad` line and the Python block of the document, in order, in the
-folder where the demo was made; the eval output the document shows is what the lines print."""
+"""docs/quality.md's "Human review" section, run as a user would: the demo, the review page, two reviewers
+at it (keyboard only, in Debian's Chromium), then every `realad` line and the Python block of the
+section (the blocks marked as run by this file), in order, in the folder where the demo was made; the
+eval output the section shows is what the lines print."""
 from __future__ import annotations
 
 import os
@@ -14,13 +15,20 @@ import pytest
 from review_rows import Reviewer
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
-DOC = Path(__file__).resolve().parents[2] / "docs" / "review.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "quality.md"
+MARK = "<!-- run by tests/docs/test_review_doc.py -->\n"
 ENV = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
 
 
+def section(text: str) -> str:
+    """The document's "Human review" section: from its heading to the next of the same level."""
+    part = text.split("\n## Human review", 1)[1]
+    return part.split("\n## ", 1)[0]
+
+
 def bash_lines(text: str) -> list[str]:
-    """The `realad` lines of the document's bash blocks, in order."""
-    blocks = re.findall(r"```bash\n(.*?)```", text, flags=re.S)
+    """The `realad` lines of the section's bash blocks marked as run here, in order."""
+    blocks = re.findall(re.escape(MARK) + r"```bash\n(.*?)```", text, flags=re.S)
     return [" ".join(line.split()) for b in blocks for line in b.splitlines() if line.startswith("realad ")]
 
 
@@ -44,8 +52,8 @@ def review(browser, page: Path, name: str, steps: list[str | tuple[str]], out: P
         r.close()
 
 
-def test_the_human_review_loop_of_docs_review_md_runs_as_written(browser, tmp_path):
-    text = DOC.read_text()
+def test_the_human_review_loop_of_docs_quality_md_runs_as_written(browser, tmp_path):
+    text = section(DOC.read_text())
     lines = bash_lines(text)
     assert [ln.split()[1] for ln in lines] == ["report", "eval", "store", "query", "report"]
     demo = realad("realad demo --out realad-demo --frames 12 --quiet", tmp_path)
@@ -71,7 +79,7 @@ def test_the_human_review_loop_of_docs_review_md_runs_as_written(browser, tmp_pa
     assert shown.strip() in printed, printed
     assert "2 frame(s) reviewed, 1 accepted" in outputs[1]
     assert (tmp_path / "report.html").is_file()
-    code = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    code = re.findall(re.escape(MARK) + r"```python\n(.*?)```", text, flags=re.S)
     assert len(code) == 1
     res = subprocess.run([sys.executable, "-c", code[0]], capture_output=True, text=True, cwd=tmp_path, env=ENV,
                          timeout=600)
