@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,20 @@ class AnnotateError(RealadError, RuntimeError):
 
 class BackendStopped(AnnotateError):
     """The backend became unavailable mid-run (every server down): finished frames were committed."""
+
+
+def redact_address(address: str) -> str:
+    """A Ray address (``HOST:PORT``, ``ray://HOST:PORT``, ...) with its user info, if any, shown as ``***@``."""
+    m = re.match(r"^((?:[A-Za-z][A-Za-z0-9+.-]*://)?)([^/?#]*@)", address)
+    return address if m is None else m.group(1) + "***@" + address[m.end():]
+
+
+def check_ray_address(address: str | None, flag: str = "--ray-address") -> None:
+    """A one-line AnnotateError, the address redacted, when ``address`` carries a user name or password:
+    Ray does not read one from the address, and the run record would keep it."""
+    if address and redact_address(address) != address:
+        raise AnnotateError(f"{flag} {redact_address(address)}: a user name or password in a Ray address is not "
+                            "used by Ray and would be kept in the run record; give HOST:PORT or ray://HOST:PORT")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +80,7 @@ class RayOptions:
 
     def __post_init__(self) -> None:
         check_types(self, AnnotateError, self.FLAGS)  # a run record's "x" for --workers is refused here
+        check_ray_address(self.address)
         if self.workers is not None and self.workers < 1:
             raise AnnotateError(f"--workers must be >= 1, got {self.workers}")
         if self.gpus_per_worker is not None and not self.gpus_per_worker >= 0:
@@ -242,4 +258,4 @@ def check_part(part) -> tuple[int, int]:
 
 
 __all__ = ["COMMAND_MODES", "EXECUTORS", "AnnotateConfig", "AnnotateError", "BackendStopped", "RayOptions",
-           "check_part", "parse_part", "part_of"]
+           "check_part", "check_ray_address", "parse_part", "part_of", "redact_address"]

@@ -40,7 +40,7 @@ import pyarrow as pa
 
 import schemas
 from annotate.backends import BackendUnavailable
-from annotate.config import AnnotateError, RayOptions
+from annotate.config import AnnotateError, RayOptions, check_ray_address
 from annotate.context import (
     Prompts,
     WorkContext,
@@ -110,6 +110,7 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             address = self.address or os.environ.get("RAY_ADDRESS") or None
             if address:
+                check_ray_address(address, "--ray-address" if self.address else "RAY_ADDRESS")
                 check_reachable(address, "--ray-address" if self.address else "RAY_ADDRESS")
             try:
                 ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING,

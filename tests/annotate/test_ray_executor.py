@@ -296,6 +296,34 @@ def test_a_bad_ray_address_exits_2_in_one_line(demo_nuscenes, tmp_path):
     assert proc.returncode == 2 and "--executor ray" in _one_error_line(stderr)
 
 
+@pytest.mark.parametrize("flag", ["--ray-address", "RAY_ADDRESS"])
+def test_a_password_in_a_ray_address_is_refused_and_never_shown(demo_nuscenes, tmp_path, flag):
+    # Ray reads no user info from an address, and the run record would keep it: refused before any
+    # connection, with the address redacted, whether the flag or the environment gave it
+    root, _ = demo_nuscenes
+    address = "ray://alice:SECRET-PW@127.0.0.1:10001"
+    args = [root, "--source", "nuscenes", "--version", "v1.0-mini", "--model", "demo", "--quiet",
+            "--store", tmp_path / "store", "--executor", "ray"]
+    if flag == "--ray-address":
+        proc = _cli(*args, "--ray-address", address)
+    else:
+        proc = _cli(*args, env={"RAY_ADDRESS": address})
+    out, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 2, stderr[-2000:]
+    line = _one_error_line(stderr)
+    assert f"{flag} ray://***@127.0.0.1:10001" in line and "user name or password" in line
+    assert "SECRET" not in out + stderr and "alice" not in out + stderr
+    assert not (tmp_path / "store" / "runs").exists()
+
+
+def test_redact_address_hides_user_info_of_every_address_form():
+    from annotate.config import redact_address
+
+    assert redact_address("ray://u:p@h:10001") == "ray://***@h:10001"
+    assert redact_address("u:p@10.0.0.1:6379") == "***@10.0.0.1:6379"
+    assert redact_address("10.0.0.1:6379") == "10.0.0.1:6379" and redact_address("auto") == "auto"
+
+
 def test_worker_backend_counters_are_summed_as_deltas():
     from annotate.executors.ray import _add_into, _numeric_delta
 
