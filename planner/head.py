@@ -45,6 +45,7 @@ from planner.htd import (
     COARSE_POSTERIORS,
     GRU_INITS,
     INFERENCE,
+    STREAM_INPUTS,
     HierarchicalTrajectoryDecoder,
     HTDOutput,
     MLPTrajectoryDecoder,
@@ -86,6 +87,9 @@ class ReALADConfig:
         coarse_posterior: what the coarse future distribution reads with the layer's inputs: ``"coarse_gt"``
             (the Bezier coarse ground truth) or ``"gt"``.
         inference: the latent outside training: ``"mean"`` of the current distribution, or ``"sample"`` (GenAD).
+        stream_inputs: what the HTD's GRU streams read: ``"latent"`` (GenAD, the paper) or
+            ``"latent+commands"`` (their layer's command feature too, so the TRI reaches the trajectory
+            directly: docs/planner.md).
         mlp_hidden, mlp_layers: the MLP decoder of ``use_htd=False`` (VAD: the input's width, 2 layers).
         lambda_plan: weight of ``loss_plan``, the L1 of the fine trajectory (0 when the host has its own).
         lambda_sim, lambda_gt_recon, lambda_coarse, lambda_kl: the paper's ``lambda_0..lambda_3``
@@ -114,6 +118,7 @@ class ReALADConfig:
     share_streams: bool = False
     coarse_posterior: str = "coarse_gt"
     inference: str = "mean"
+    stream_inputs: str = "latent"
     mlp_hidden: int | None = None
     mlp_layers: int = 2
     lambda_plan: float = 1.0
@@ -135,7 +140,8 @@ class ReALADConfig:
         if not (isinstance(self.mlp_layers, int) and self.mlp_layers >= 0):
             raise PlannerError(f"ReALADConfig.mlp_layers must be an integer >= 0, got {self.mlp_layers!r}")
         for name, allowed in (("command_fusion", FUSIONS), ("gru_init", GRU_INITS),
-                              ("coarse_posterior", COARSE_POSTERIORS), ("inference", INFERENCE)):
+                              ("coarse_posterior", COARSE_POSTERIORS), ("inference", INFERENCE),
+                              ("stream_inputs", STREAM_INPUTS)):
             if getattr(self, name) not in allowed:
                 raise PlannerError(f"ReALADConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("lambda_plan", "lambda_sim", "lambda_gt_recon", "lambda_coarse", "lambda_kl", "beta_c", "beta_f"):
@@ -203,7 +209,8 @@ class ReALADHead(nn.Module):
         if cfg.use_htd:
             self.decoder: nn.Module = HierarchicalTrajectoryDecoder(
                 ego_dim, cond, cfg.horizon, cfg.num_modes, cfg.latent_dim, cfg.min_log_sigma, cfg.max_log_sigma,
-                cfg.gru_layers, cfg.gru_hidden, cfg.gru_init, cfg.share_streams, cfg.coarse_posterior, cfg.inference)
+                cfg.gru_layers, cfg.gru_hidden, cfg.gru_init, cfg.share_streams, cfg.coarse_posterior, cfg.inference,
+                cfg.stream_inputs)
         else:
             self.decoder = MLPTrajectoryDecoder(ego_dim + 2 * cond, cfg.horizon, cfg.num_modes, cfg.mlp_hidden,
                                                 cfg.mlp_layers)

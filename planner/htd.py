@@ -22,7 +22,10 @@ What the paper leaves open follows GenAD (``GenAD_head.py``: ``distribution_forw
 - the GRU has 4 layers (GenAD's ``layer_dim``) of ``ego_dim / 4`` units, and its initial state is ``f_ego``
   split into 4 chunks, one per layer (``gru_init="split"``: GenAD reshapes its state features into the GRU's
   hidden state; we split per sample); ``gru_init="linear"`` maps ``f_ego`` to the state by a learned layer,
-  for any width. The GRU's input is ``z`` repeated ``T`` times (GenAD and the paper);
+  for any width. The GRU's input is ``z`` repeated ``T`` times (GenAD and the paper:
+  ``stream_inputs="latent"``); ``"latent+commands"`` feeds each stream its layer's command feature
+  too, ``[z^c; g_reactive]`` and ``[z^f; g_regulatory]``, so the commands reach the trajectory directly
+  and not only through the latent (which a small HTD learns to ignore: docs/benchmarks.md, bench.planner);
 - the waypoint MLP is GenAD's ``PredictModel`` head: ``hidden -> 2 hidden -> 4 hidden -> 2`` (x num_modes);
 - the coarse and the fine stream have their own GRU and MLP (``share_streams=False``; the paper writes one
   equation for both).
@@ -38,6 +41,7 @@ from planner.errors import PlannerError
 from planner.losses import coarse_trajectory_gt
 
 GRU_INITS = ("split", "linear")
+STREAM_INPUTS = ("latent", "latent+commands")
 INFERENCE = ("mean", "sample")
 COARSE_POSTERIORS = ("coarse_gt", "gt")
 
@@ -82,10 +86,14 @@ def waypoint_mlp(hidden: int, out_dim: int) -> nn.Sequential:
 
 
 class TrajectoryStream(nn.Module):
-    """``h = GRU(repeat(z, T), f_ego)``, ``pred = MLP(h)``: ``(B, L), (B, ego_dim)`` -> ``(B, M, T, 2)``."""
+    """``h = GRU(repeat(z, T), f_ego)``, ``pred = MLP(h)``: ``(B, L), (B, ego_dim)`` -> ``(B, M, T, 2)``.
+
+    ``context_dim`` > 0: ``forward`` takes a ``(B, context_dim)`` context too, and the GRU reads
+    ``repeat([z; context], T)``.
+    """
 
     def __init__(self, latent_dim: int, ego_dim: int, horizon: int, num_modes: int = 1, hidden_dim: int | None = None,
-                 num_layers: int = 4, init: str = "split"):
+                 num_layers: int = 4, init: str = "split", context_dim: int = 0):
         super().__init__()
         if init not in GRU_INITS:
             raise PlannerError(f"gru_init must be one of {GRU_INITS}, got {init!r}")
@@ -98,12 +106,18 @@ class TrajectoryStream(nn.Module):
             raise PlannerError(f"gru_init='split' cuts f_ego ({ego_dim}) into {num_layers} states of {hidden_dim}: "
                                f"{num_layers} x {hidden_dim} != {ego_dim}; use gru_init='linear'")
         self.horizon, self.num_modes, self.hidden_dim, self.num_layers = horizon, num_modes, hidden_dim, num_layers
+        self.context_dim = context_dim
         self.init_proj = nn.Linear(ego_dim, num_layers * hidden_dim) if init == "linear" else None
-        self.gru = nn.GRU(latent_dim, hidden_dim, num_layers, batch_first=True)
+        self.gru = nn.GRU(latent_dim + context_dim, hidden_dim, num_layers, batch_first=True)
         self.mlp = waypoint_mlp(hidden_dim, 2 * num_modes)
 
-    def forward(self, z: Tensor, f_ego: Tensor) -> Tensor:
+    def forward(self, z: Tensor, f_ego: Tensor, context: Tensor | None = None) -> Tensor:
         b = z.shape[0]
+        if self.context_dim:
+            if context is None or tuple(context.shape) != (b, self.context_dim):
+                got = None if context is None else tuple(context.shape)
+                raise PlannerError(f"the stream reads a context of shape ({b}, {self.context_dim}), got {got}")
+            z = torch.cat([z, context.to(z.dtype)], dim=-1)
         h0 = f_ego if self.init_proj is None else self.init_proj(f_ego)
         h0 = h0.reshape(b, self.num_layers, self.hidden_dim).transpose(0, 1).contiguous()
         h, _ = self.gru(z[:, None, :].expand(b, self.horizon, z.shape[-1]), h0)
@@ -141,19 +155,28 @@ class HierarchicalTrajectoryDecoder(nn.Module):
         gru_layers, gru_hidden, gru_init, share_streams: of the streams (see the module docstring).
         coarse_posterior: what the coarse future distribution reads: ``"coarse_gt"`` or ``"gt"``.
         inference: ``"mean"`` or ``"sample"``: the latent taken outside training.
+        stream_inputs: what the streams' GRUs read: ``"latent"`` (GenAD, the paper) or
+            ``"latent+commands"`` (each stream its layer's command feature too; the same as
+            ``"latent"`` when ``command_dim`` is 0).
     """
 
     def __init__(self, ego_dim: int = 256, command_dim: int = 16, horizon: int = 6, num_modes: int = 1,
                  latent_dim: int = 32, min_log_sigma: float = -5.0, max_log_sigma: float = 5.0, gru_layers: int = 4,
                  gru_hidden: int | None = None, gru_init: str = "split", share_streams: bool = False,
-                 coarse_posterior: str = "coarse_gt", inference: str = "mean"):
+                 coarse_posterior: str = "coarse_gt", inference: str = "mean", stream_inputs: str = "latent"):
         super().__init__()
+        if stream_inputs not in STREAM_INPUTS:
+            raise PlannerError(f"stream_inputs must be one of {STREAM_INPUTS}, got {stream_inputs!r}")
+        if share_streams and stream_inputs != "latent" and command_dim:
+            raise PlannerError("share_streams with stream_inputs='latent+commands': the two streams read different "
+                               "command features, so each needs its own GRU")
         if inference not in INFERENCE:
             raise PlannerError(f"inference must be one of {INFERENCE}, got {inference!r}")
         if coarse_posterior not in COARSE_POSTERIORS:
             raise PlannerError(f"coarse_posterior must be one of {COARSE_POSTERIORS}, got {coarse_posterior!r}")
         self.ego_dim, self.command_dim, self.horizon, self.latent_dim = ego_dim, command_dim, horizon, latent_dim
         self.inference, self.coarse_posterior = inference, coarse_posterior
+        self.stream_context = stream_inputs == "latent+commands" and command_dim > 0
         dist = dict(latent_dim=latent_dim, min_log_sigma=min_log_sigma, max_log_sigma=max_log_sigma)
         coarse_in, fine_in, future = ego_dim + command_dim, ego_dim + latent_dim + command_dim, 2 * horizon
         self.coarse_current = DistributionEncoder(coarse_in, **dist)
@@ -161,7 +184,8 @@ class HierarchicalTrajectoryDecoder(nn.Module):
         self.fine_current = DistributionEncoder(fine_in, **dist)
         self.fine_future = DistributionEncoder(fine_in + future, **dist)
         stream = dict(latent_dim=latent_dim, ego_dim=ego_dim, horizon=horizon, num_modes=num_modes,
-                      hidden_dim=gru_hidden, num_layers=gru_layers, init=gru_init)
+                      hidden_dim=gru_hidden, num_layers=gru_layers, init=gru_init,
+                      context_dim=command_dim if self.stream_context else 0)
         self.coarse_stream = TrajectoryStream(**stream)
         self.fine_stream = self.coarse_stream if share_streams else TrajectoryStream(**stream)
 
@@ -205,7 +229,8 @@ class HierarchicalTrajectoryDecoder(nn.Module):
         current_f = self.fine_current(torch.cat(regulatory, dim=-1))
         z_f = self._draw(current_f, future_f)
         future = None if gt is None else {"coarse": future_c, "fine": future_f}
-        return HTDOutput(fine=self.fine_stream(z_f, f_ego), coarse=self.coarse_stream(z_c, f_ego),
+        ctx_c, ctx_f = (g_reactive, g_regulatory) if self.stream_context else (None, None)
+        return HTDOutput(fine=self.fine_stream(z_f, f_ego, ctx_f), coarse=self.coarse_stream(z_c, f_ego, ctx_c),
                          current={"coarse": current_c, "fine": current_f}, future=future,
                          z={"coarse": z_c, "fine": z_f})
 
@@ -234,5 +259,5 @@ class MLPTrajectoryDecoder(nn.Module):
         return self.mlp(x).reshape(x.shape[0], self.num_modes, self.horizon, 2)
 
 
-__all__ = ["COARSE_POSTERIORS", "GRU_INITS", "INFERENCE", "DistributionEncoder", "HTDOutput",
+__all__ = ["COARSE_POSTERIORS", "GRU_INITS", "INFERENCE", "STREAM_INPUTS", "DistributionEncoder", "HTDOutput",
            "HierarchicalTrajectoryDecoder", "MLPTrajectoryDecoder", "TrajectoryStream", "waypoint_mlp"]

@@ -180,6 +180,9 @@ def test_settings_are_checked_when_built():
         ReALADConfig(query_dim=0)
     with pytest.raises(PlannerError, match="gru_init"):
         ReALADConfig(gru_init="zeros")
+    with pytest.raises(PlannerError, match="stream_inputs must be one of"):
+        ReALADConfig(stream_inputs="commands")
+    assert ReALADHead(**SMALL, stream_inputs="latent+commands").decoder.fine_stream.context_dim == SMALL.get("command_dim", 16)
     with pytest.raises(PlannerError, match="lambda_kl"):
         ReALADConfig(lambda_kl=-1.0)
     base = ReALADConfig(**SMALL)

@@ -222,6 +222,35 @@ def test_htd_without_commands_and_its_input_checks():
         HierarchicalTrajectoryDecoder(inference="mode")
 
 
+def test_htd_streams_read_their_layers_command_with_latent_plus_commands():
+    torch.manual_seed(11)
+    f, gr, gg, gt = _htd_inputs()
+    htd = HierarchicalTrajectoryDecoder(ego_dim=32, command_dim=16, latent_dim=8, stream_inputs="latent+commands").eval()
+    assert htd.coarse_stream.gru.input_size == htd.fine_stream.gru.input_size == 8 + 16
+    out = htd(f, gr, gg)
+    # each stream is GRU(repeat([z; g], T), f_ego) with its own layer's command feature
+    h0 = f.reshape(4, 4, 8).transpose(0, 1).contiguous()
+    for stream, z, g, got in ((htd.fine_stream, out.z["fine"], gg, out.fine),
+                              (htd.coarse_stream, out.z["coarse"], gr, out.coarse)):
+        h, _ = stream.gru(torch.cat([z, g], dim=-1)[:, None].expand(4, 6, 24), h0)
+        torch.testing.assert_close(got[:, 0], stream.mlp(h))
+    # the fine stream reads g_regulatory directly: with its latent held, the trajectory still follows it
+    z_f = out.z["fine"]
+    moved = htd.fine_stream(z_f, f, gg + 1.0)
+    assert not torch.allclose(moved, htd.fine_stream(z_f, f, gg))
+    with pytest.raises(PlannerError, match=r"context of shape \(4, 16\), got None"):
+        htd.fine_stream(z_f, f)
+    # the default is the paper's: the latent alone
+    assert HierarchicalTrajectoryDecoder(ego_dim=32, command_dim=16, latent_dim=8).fine_stream.gru.input_size == 8
+    # without commands there is nothing to add; one shared stream cannot read two command features
+    alone = HierarchicalTrajectoryDecoder(ego_dim=32, command_dim=0, latent_dim=8, stream_inputs="latent+commands")
+    assert alone.fine_stream.gru.input_size == 8 and alone(f).fine.shape == (4, 1, 6, 2)
+    with pytest.raises(PlannerError, match="share_streams"):
+        HierarchicalTrajectoryDecoder(ego_dim=32, command_dim=16, share_streams=True, stream_inputs="latent+commands")
+    with pytest.raises(PlannerError, match="stream_inputs must be one of"):
+        HierarchicalTrajectoryDecoder(stream_inputs="commands")
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_mlp_decoder_is_vads_ego_fut_decoder_shape(dtype):
     dec = MLPTrajectoryDecoder(in_dim=48, horizon=6, num_modes=3).to(dtype)
