@@ -41,10 +41,11 @@ def scores(entries) -> tuple[float, float, int, int, int]:
     return tp / (tp + fp), tp / (tp + fn), tp, fp, fn
 
 
-def test_the_labelled_set_has_at_least_80_sentences_with_negations_and_hedges():
-    assert len(DEV) >= 80
-    assert sum(any(c.startswith("-") for c in labels.values()) for _, labels in DEV) >= 10  # negations
-    assert sum(not labels for _, labels in DEV) >= 10  # hedges, conditions, other road users, nouns
+@pytest.mark.parametrize("entries", [DEV, HELDOUT], ids=["dev", "heldout"])
+def test_the_labelled_set_has_at_least_80_sentences_with_negations_and_hedges(entries):
+    assert len(entries) >= 80
+    assert sum(any(c.startswith("-") for c in labels.values()) for _, labels in entries) >= 10  # negations
+    assert sum(not labels for _, labels in entries) >= 10  # hedges, conditions, other road users, nouns
 
 
 @pytest.mark.parametrize("name, entries, floor", [("dev", DEV, 0.95), ("heldout", HELDOUT, 0.75)])
