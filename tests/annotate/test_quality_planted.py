@@ -28,7 +28,13 @@ def test_health_flags_exactly_the_planted_rows(planted):
     # lengths: the 3-word placeholder is short, the prompt copy and the loop are long
     assert flagged["short"] == qs.planted("placeholder", keys)
     assert flagged["long"] == qs.planted("prompt_copy", keys) | qs.planted("loop", keys)
-    assert not flagged.get("truncated")
+    # cut by max_new_tokens: the kept (last) attempt ended in 'length'; a cut first attempt whose retry
+    # stopped is not truncated but counts in any_attempt
+    assert flagged["truncated"] == qs.truncated(keys)
+    t = s["health"]["truncated"]
+    assert t["final"] == len(qs.truncated(keys)) == 2
+    assert t["any_attempt"] == len(qs.truncated(keys, any_attempt=True)) == 3
+    assert {e["key"] for e in s["health"]["examples"]["truncated"]} == qs.truncated(keys)
     loop = s["health"]["examples"]["loop"][0]
     assert loop["ngram"] and loop["repeats"] >= 5
 
@@ -78,10 +84,11 @@ def test_the_report_shows_the_planted_frames_as_text_quality_cards(tmp_path_fact
                             reference_info={"root": str(root)})
     html = page.path.read_text()
     cards = set(re.findall(r'class="card quality" data-key="([0-9a-f]+)" data-kind="([^"]+)"', html))
-    for key in qs.planted("loop", keys):
-        assert (key, "loop") in cards
-    for key in qs.planted("contradiction speed", keys):
-        assert (key, "contradiction (speed)") in cards
-    for key in qs.planted("hallucination bus", keys):
-        assert (key, "hallucination (bus)") in cards
+    assert {k for k, kind in cards if kind == "loop"} == qs.planted("loop", keys)
+    assert {(k, kind) for k, kind in cards if kind.startswith("contradiction")} == \
+        {(k, "contradiction (direction)") for k in qs.planted("contradiction direction", keys)} | \
+        {(k, "contradiction (speed)") for k in qs.planted("contradiction speed", keys)}
+    assert {(k, kind) for k, kind in cards if kind.startswith("hallucination")} == \
+        {(k, "hallucination (bus)") for k in qs.planted("hallucination bus", keys)} | \
+        {(k, "hallucination (pedestrian)") for k in qs.planted("hallucination pedestrian", keys)}
     assert {k for k, kind in cards if kind == "empty"} == qs.planted("empty", keys)
