@@ -121,6 +121,10 @@ def register(app: typer.Typer) -> None:
                 typer.echo(_human(store, human, skip_bad, given and (reference, reference_root, source, version, split),
                                   as_json))
                 return
+            if against_set is not None and section and set(section) != {"agreement"}:
+                raise UsageError("--against-set B compares two sets' commands (the agreement); --section "
+                                 f"{', '.join(x for x in section if x != 'agreement')} is per set: run `realad eval STORE "
+                                 "--set A --section ...` for it")
             if listed and not disagreements:
                 raise UsageError("--list names what --disagreements FILE lists; give --disagreements FILE")
             sections = check_sections(section)
@@ -137,7 +141,7 @@ def register(app: typer.Typer) -> None:
                     report = compare_sets(st, set_id, against_set, categories=category, reference=table)
                 else:  # none given: the reference the store keeps (realad store add-reference), if any
                     report = evaluate(st, table, set_id, categories=category, reference_info=info,
-                                      sections=sections if section else None,
+                                      sections=sections if section else None, version=version,
                                       frames=as_json or bool(listed))  # every flagged frame only where shown
             if plots:
                 for path in write_plots(report, plots):

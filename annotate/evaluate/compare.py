@@ -19,7 +19,6 @@ from annotate.quality.blind import blind_comparison
 from annotate.quality.grounding import Boxes, nuscenes_boxes
 from annotate.quality.rows import QualityRows
 from annotate.quality.sections import (
-    NO_REFERENCE_SECTIONS,
     SECTIONS,
     QualityError,
     SetQuality,
@@ -199,6 +198,11 @@ class _Joined:
         return SetReport(set_id, info, frames, with_ref, reports, not_compared, disagreements)
 
 
+def _recorded(reference: pa.Table) -> dict[str, Any]:
+    """What a reference table records about itself (``evaluate``'s own ``reference_info`` hides the function)."""
+    return reference_info(reference)
+
+
 def _open(store: str | os.PathLike | Store) -> tuple[Store, bool]:
     return (store, False) if isinstance(store, Store) else (open_store(store), True)
 
@@ -233,30 +237,54 @@ def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
     return table, {"stored": str(path), **{k: info[k] for k in ("root", "source_options", "rules") if k in info}}
 
 
-def _boxes_for(reference_info: dict[str, Any] | None, datasets: Sequence[str]) -> Boxes | None:
-    """The nuScenes boxes of the dataset the reference was computed from, when its folder is here."""
-    info = reference_info or {}
-    root = info.get("root")
-    if datasets != ["nuscenes"] or not root or not os.path.isdir(root):
-        return None
-    version = (info.get("source_options") or {}).get("version") or "v1.0-mini"
-    return nuscenes_boxes(root, version)
+def _grounding_boxes(root: str | os.PathLike | None, datasets: Sequence[str], recorded: str | None,
+                     version: str | None, explicit: bool) -> tuple[Boxes | None, str | None]:
+    """The nuScenes boxes under ``root`` (the dataset the reference was computed from, or the one given),
+    or None and why not: a one-line reason ``realad eval`` prints as the section's "not computed" line,
+    or raises as a :class:`QualityError` when the user asked for grounding by name (``explicit``).
+
+    The nuScenes version is the one the reference recorded (``recorded``) or the one given
+    (``version``); never a default: a v1.0-trainval dataset read as v1.0-mini would ground nothing.
+    """
+    why = None
+    if version and recorded and version != recorded:
+        raise QualityError(f"--version {version} but the reference was computed from {recorded}; give the "
+                           "reference's version or recompute the reference")
+    if datasets and list(datasets) != ["nuscenes"]:
+        why = f"grounding reads nuScenes 3D boxes; the reference is for {', '.join(datasets)}"
+    elif root is None:
+        why = "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes"
+    elif not os.path.isdir(root):
+        why = f"the dataset root {root} is not a folder on this machine: give --reference-root ROOT --source nuscenes"
+    elif not (version or recorded):
+        why = (f"the reference does not record which nuScenes version it read under {root}: give --version "
+               "(e.g. v1.0-trainval)")
+    else:
+        try:
+            return nuscenes_boxes(root, version or recorded), None
+        except RealadError as exc:  # a layout without sample_annotation.json, ...
+            why = f"the dataset's 3D boxes cannot be read: {exc}"
+    if explicit:
+        raise QualityError(f"grounding cannot be computed: {why}")
+    return None, why
 
 
 def _quality(rows: QualityRows, ids: Sequence[str], infos: dict[str, dict[str, Any]], secs: Sequence[str], *,
-             reference: bool, boxes: Boxes | None, embeddings: bool,
-             frames: bool) -> tuple[dict[str, SetQuality], list[dict[str, Any]]]:
+             reference: bool, boxes: Boxes | None, no_boxes: str | None, categories: Sequence[str],
+             embeddings: bool, frames: bool) -> tuple[dict[str, SetQuality], list[dict[str, Any]]]:
     """Each set's asked quality sections and the blind pairs, from one rows table."""
     quality = {sid: set_quality(rows, sid, infos.get(sid, {}), secs, reference=reference, boxes=boxes,
-                                embeddings=embeddings, frames=frames) for sid in ids} if secs else {}
+                                no_boxes=no_boxes, categories=categories, embeddings=embeddings, frames=frames)
+               for sid in ids} if secs else {}
     blind = [blind_comparison(rows, a, b, reference=reference) for a, b in blind_pairs(infos, ids)]
     return quality, blind
 
 
 def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_id: str | None = None, *,
              categories: Sequence[str] | None = None, reference_info: dict[str, Any] | None = None,
-             sections: Sequence[str] | None = None, boxes: Boxes | None = None, embeddings: bool = True,
-             frames: bool = True) -> EvalReport:
+             sections: Sequence[str] | None = None, boxes: Boxes | None = None,
+             dataset_root: str | os.PathLike | None = None, version: str | None = None,
+             grounding_required: bool | None = None, embeddings: bool = True, frames: bool = True) -> EvalReport:
     """Each annotation set of ``store`` (or only ``set_id``, a unique prefix works) against ``reference``,
     and the quality sections of :mod:`annotate.quality`, from one pass over the store.
 
@@ -271,7 +299,12 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
 
     ``sections`` (``agreement``, ``health``, ``contradictions``, ``flicker``, ``grounding``; default all)
     picks what is computed; grounding needs ``boxes`` (:func:`annotate.quality.grounding.nuscenes_boxes`),
-    taken from the reference's dataset root when it is a nuScenes folder on this machine.
+    read from ``dataset_root`` or else the reference's dataset root when it is a nuScenes folder on this
+    machine, with the nuScenes ``version`` the reference records (or ``version``; never a default).
+    When the boxes cannot be had, grounding is skipped with the reason in the set's ``skipped``, or
+    refused (:class:`annotate.quality.QualityError`) when ``sections`` names it (``grounding_required``
+    says otherwise).
+    ``categories`` narrows the agreement, contradictions and flicker alike.
     ``embeddings=False`` skips the near-duplicate search; ``frames=False`` keeps the quality sections to
     counts and examples (every flagged frame is listed only with ``frames``: ``--json``, ``--list``).
 
@@ -282,6 +315,7 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
     cats = _check_categories(categories)
     secs = check_sections(sections)
     quality_secs = [x for x in secs if x in SECTIONS]
+    explicit = (sections is not None and "grounding" in secs) if grounding_required is None else grounding_required
     st, owned = _open(store)
     try:
         ids = _sets_to_evaluate(st, set_id)
@@ -292,14 +326,20 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
             except NoReference:
                 if "agreement" in secs and sections:
                     raise
-                return _without_reference(st, ids, infos, quality_secs, embeddings, frames)
+                boxes, why = (boxes, None) if boxes is not None or "grounding" not in quality_secs else \
+                    _grounding_boxes(dataset_root, [], None, version, explicit)
+                return _without_reference(st, ids, infos, quality_secs, cats, boxes, why, embeddings, frames)
             reference_info = {**stored, **(reference_info or {})}
         ref = check_reference(reference)
         datasets = sorted(set(pc.unique(ref.column("dataset").drop_null()).to_pylist()))
         info = {"kind": "reference", **(reference_info or {}), "dataset": ", ".join(datasets) or None,
                 "keys": ref.num_rows}
+        why = None
         if "grounding" in quality_secs and boxes is None:
-            boxes = _boxes_for(reference_info, datasets)
+            recorded = ((reference_info or {}).get("source_options")  # what describes it, else what it records
+                        or _recorded(reference).get("source_options") or {}).get("version")
+            boxes, why = _grounding_boxes(dataset_root or (reference_info or {}).get("root"), datasets,
+                                          recorded, version, explicit)
         with closing(_Joined(st, ids, ref, cats)) as joined:
             _check_dataset(joined.sources(), datasets)
             reports = [joined.report(sid, infos.get(sid, {}), "the reference") for sid in ids]
@@ -313,7 +353,7 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
             paired = [p for i, a in enumerate(ids) for b in ids[i + 1:] for p in joined.paired(a, b)] \
                 if "agreement" in secs else []
             quality, blind = _quality(joined.rows, ids, infos, quality_secs, reference=True, boxes=boxes,
-                                      embeddings=embeddings, frames=frames)
+                                      no_boxes=why, categories=cats, embeddings=embeddings, frames=frames)
         for r in reports:
             r.quality = quality.get(r.set_id)
         return EvalReport(str(st.root), info, reports, paired, blind)
@@ -323,40 +363,40 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
 
 
 def _without_reference(st: Store, ids: Sequence[str], infos: dict[str, dict[str, Any]], secs: Sequence[str],
-                       embeddings: bool, frames: bool) -> EvalReport:
-    """The report of a store with no reference: the quality sections that need none."""
-    secs = [x for x in secs if x in NO_REFERENCE_SECTIONS or x == "flicker"]
+                       categories: Sequence[str], boxes: Boxes | None, no_boxes: str | None, embeddings: bool,
+                       frames: bool) -> EvalReport:
+    """The report of a store with no reference: the quality sections that need none (flicker without the
+    reference's rates; grounding where the boxes were given, else skipped saying why)."""
     with closing(QualityRows(st, ids)) as rows:
         counts = dict(zip(*st.sql(f"SELECT annotation_set, count(*) AS n FROM {rows.table} GROUP BY 1")
                           .to_pydict().values()))
-        quality, blind = _quality(rows, ids, infos, secs, reference=False, boxes=None, embeddings=embeddings,
-                                  frames=frames)
+        quality, blind = _quality(rows, ids, infos, secs, reference=False, boxes=boxes, no_boxes=no_boxes,
+                                  categories=categories, embeddings=embeddings, frames=frames)
     reports = [SetReport(sid, infos.get(sid, {}), int(counts.get(sid, 0)), 0, {}, {}, quality=quality.get(sid))
                for sid in ids]
-    for r in reports:
-        if r.quality is not None and "grounding" not in secs:
-            r.quality.skipped.pop("grounding", None)
     return EvalReport(str(st.root), {"kind": "none"}, reports, [], blind)
 
 
 def quality(store: str | os.PathLike | Store, set_id: str | None = None, *, sections: Sequence[str] | None = None,
             reference: pa.Table | None = None, dataset_root: str | os.PathLike | None = None, source: str | None = None,
-            version: str = "v1.0-mini", embeddings: bool = True) -> EvalReport:
+            version: str | None = None, embeddings: bool = True) -> EvalReport:
     """The quality figures of every set of ``store`` (or ``set_id``), for notebooks: :func:`evaluate` with
     the quality sections only (``sections`` picks among :data:`annotate.quality.SECTIONS`); each set's
     ``quality`` and the report's ``blind`` pairs hold them.
 
     ``reference`` (None: the store's own, if it keeps one) adds the reference's flicker beside the
     set's and the blind baseline's agreements; ``dataset_root`` with ``source="nuscenes"`` adds
-    grounding against its boxes (:func:`annotate.quality.grounding.nuscenes_boxes`).
+    grounding against its boxes (:func:`annotate.quality.grounding.nuscenes_boxes`), read with the
+    nuScenes ``version`` the reference records, or ``version`` (needed without such a reference).
     """
     secs = [x for x in check_sections(sections) if x in SECTIONS]
-    boxes = None
-    if "grounding" in secs and dataset_root is not None:
-        if source != "nuscenes":
-            raise QualityError(f"grounding reads nuScenes boxes; source {source!r} has none here")
-        boxes = nuscenes_boxes(dataset_root, version)
-    return evaluate(store, reference, set_id, sections=secs, boxes=boxes, embeddings=embeddings)
+    if "grounding" in secs and dataset_root is not None and source != "nuscenes":
+        raise QualityError(f"grounding reads nuScenes boxes; source {source!r} has none here")
+    info = None if reference is None else \
+        {k: v for k, v in reference_info(reference).items() if k in ("root", "source_options", "rules")}
+    return evaluate(store, reference, set_id, sections=secs, dataset_root=dataset_root, version=version,
+                    reference_info=info, grounding_required=bool(sections) and "grounding" in secs,
+                    embeddings=embeddings)
 
 
 def compare_sets(store: str | os.PathLike | Store, set_id: str, against_set: str, *,

@@ -16,7 +16,8 @@ from the ego). A box is **in the lane** when in view, ahead of the ego and at mo
 straight corridor: on a curve the car ahead may fall outside it), with a visibility of at least
 :data:`MIN_VISIBILITY` (nuScenes level 2: 40-60 % visible).
 
-Figures per set, over its frames the dataset has:
+Figures per set, over its frames the dataset has (a frame whose CAM_FRONT has no ego pose or no
+camera calibration is left out: its boxes cannot be placed; ``frames_without_boxes`` counts them):
 
 - ``mention_precision``: of the (frame, named class) mentions, the share with a box of that class
   in view (any visibility: a partly hidden car still grounds "car"); one minus it is the
@@ -30,7 +31,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -70,11 +71,14 @@ BOX_SCHEMA = pa.schema([("key", pa.string()), ("cls", pa.string()), ("ahead_m", 
 
 @dataclass
 class Boxes:
-    """The boxes of a dataset's frames (:data:`BOX_SCHEMA`) and the keys of all its frames."""
+    """The boxes of a dataset's frames (:data:`BOX_SCHEMA`) and the keys of all its frames whose boxes
+    could be placed; ``unplaced``: the frames left out for want of an ego pose or a camera calibration
+    (their boxes cannot be put in the camera: what they name is neither grounded nor hallucinated)."""
 
     table: pa.Table
     samples: set[str]
     source: str
+    unplaced: set[str] = field(default_factory=set)
 
 
 def nuscenes_boxes(root: str | os.PathLike, version: str = "v1.0-mini", keys: Iterable[str] | None = None) -> Boxes:
@@ -97,11 +101,16 @@ def nuscenes_boxes(root: str | os.PathLike, version: str = "v1.0-mini", keys: It
         if tok in fronts and instance_class.get(a.get("instance_token")):
             per_sample.setdefault(tok, []).append(a)
     cols: dict[str, list] = {f.name: [] for f in BOX_SCHEMA}
+    unplaced = set()
+    for tok, sd in fronts.items():
+        cs = cams.get(sd.get("calibrated_sensor_token"))
+        if poses.get(sd.get("ego_pose_token")) is None or cs is None or not cs.get("camera_intrinsic"):
+            unplaced.add(tok)
     for tok, anns in per_sample.items():
-        sd = fronts[tok]
-        ep, cs = poses.get(sd.get("ego_pose_token")), cams.get(sd.get("calibrated_sensor_token"))
-        if ep is None or cs is None or not cs.get("camera_intrinsic"):
+        if tok in unplaced:
             continue
+        sd = fronts[tok]
+        ep, cs = poses[sd["ego_pose_token"]], cams[sd["calibrated_sensor_token"]]
         p = np.asarray([a["translation"] for a in anns], dtype=float)
         ego = (p - np.asarray(ep["translation"], float)) @ quaternion_matrix(ep["rotation"])  # R^T (p - t)
         cam = (ego - np.asarray(cs["translation"], float)) @ quaternion_matrix(cs["rotation"])
@@ -127,7 +136,7 @@ def nuscenes_boxes(root: str | os.PathLike, version: str = "v1.0-mini", keys: It
             cols["in_view"].append(in_view)
             cols["in_lane"].append(in_view and ego[i, 0] > 0 and abs(ego[i, 1]) <= LANE_HALF_WIDTH_M
                                    and vis >= MIN_VISIBILITY)
-    return Boxes(pa.table(cols, schema=BOX_SCHEMA), set(fronts), "nuscenes")
+    return Boxes(pa.table(cols, schema=BOX_SCHEMA), set(fronts) - unplaced, "nuscenes", unplaced)
 
 
 @dataclass
@@ -142,6 +151,7 @@ class Grounding:
     classes: dict[str, dict[str, Any]]
     hallucinations: pa.Table
     missed: pa.Table  # key, cls, ahead_m: the closest in-lane object the strategy does not name
+    without_boxes: int = 0  # the set's frames left out: no ego pose or calibration to place their boxes
 
     @property
     def mention_precision(self) -> float | None:
@@ -152,7 +162,8 @@ class Grounding:
         return self.closest_named / self.closest_frames if self.closest_frames else None
 
     def to_dict(self, keys: bool = True) -> dict[str, Any]:
-        out = {"frames": self.frames, "mentions": self.mentions, "grounded": self.grounded,
+        out = {"frames": self.frames, "frames_without_boxes": self.without_boxes, "mentions": self.mentions,
+               "grounded": self.grounded,
                "mention_precision": self.mention_precision,
                "hallucination_rate": None if self.mention_precision is None else 1 - self.mention_precision,
                "closest_frames": self.closest_frames, "closest_named": self.closest_named,
@@ -171,13 +182,17 @@ def grounding(quality_rows: QualityRows, set_id: str, boxes: Boxes) -> Grounding
     st = quality_rows.st
     con = st.connection()
     con.register("_realad_samples", pa.table({"key": sorted(boxes.samples)}))
+    con.register("_realad_unplaced", pa.table({"key": pa.array(sorted(boxes.unplaced), pa.string())}))
     try:
+        unplaced = st.sql(f"SELECT count(*) AS n FROM {quality_rows.table} WHERE annotation_set = $s "
+                          "AND key IN (SELECT key FROM _realad_unplaced)", {"s": set_id}).column("n")[0].as_py()
         rows = st.sql(f"SELECT r.key, r.text_id, x.t AS strategy_text FROM {quality_rows.table} AS r "
                       f"LEFT JOIN {quality_rows.texts(set_id)} AS x USING (text_id) "
                       "WHERE r.annotation_set = $s AND r.key IN (SELECT key FROM _realad_samples) ORDER BY r.key",
                       {"s": set_id})
     finally:
         con.unregister("_realad_samples")
+        con.unregister("_realad_unplaced")
     b = boxes.table
     in_view: dict[str, set[str]] = {}
     closest: dict[str, tuple[float, str]] = {}
@@ -228,7 +243,7 @@ def grounding(quality_rows: QualityRows, set_id: str, boxes: Boxes) -> Grounding
                  schema=pa.schema([("key", pa.string()), ("mention", pa.string())]))
     ms = pa.table({"key": [k for k, _, _ in missed], "cls": [c for _, c, _ in missed], "ahead_m": [a for _, _, a in missed]},
                   schema=pa.schema([("key", pa.string()), ("cls", pa.string()), ("ahead_m", pa.float64())]))
-    return Grounding(rows.num_rows, mentions, grounded, closest_frames, closest_named, classes, h, ms)
+    return Grounding(rows.num_rows, mentions, grounded, closest_frames, closest_named, classes, h, ms, int(unplaced))
 
 
 __all__ = ["BOX_SCHEMA", "Boxes", "CLASS_RANGE", "Grounding", "LANE_HALF_WIDTH_M", "MIN_VISIBILITY",

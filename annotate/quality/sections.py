@@ -11,6 +11,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import pyarrow as pa
+import pyarrow.compute as pc
+
 import prompts
 from annotate.quality.contradictions import Contradictions, contradictions
 from annotate.quality.flicker import Flicker, flicker
@@ -80,15 +83,17 @@ def set_text(s: SetQuality, indent: str = "  ") -> Iterable[str]:
         L, c, t = h.length, h.collapse, h.truncated
         yield (f"{indent}strategy health ({h.frames} frames): empty {h.empty} ({_pct(h.share(h.empty))}), placeholder "
                f"{h.placeholder}, prompt copies {h.prompt_copy}, loops {h.loops} ({_pct(h.share(h.loops))}), cut by "
-               f"max_new_tokens {t['final']} ({_pct(h.share(t['final']))}; any attempt {t['any_attempt']}; no finish "
-               f"reason recorded for {t['unknown']})")
+               f"max_new_tokens {t['final']} ({_pct(h.share(t['final']))}{_eg(h, 'truncated', '; ')}; any attempt "
+               f"{t['any_attempt']}; no finish reason recorded for {t['unknown']})")
         if c["frames_with_text"]:
             yield (f"{indent}  length in words: median {L['median']:.0f} (p5 {L['p5']:.0f}, p95 {L['p95']:.0f}, "
-                   f"max {L['max']:.0f}); outliers {L['short']} short (< {max(0, L['low_fence']):.0f}), {L['long']} long "
-                   f"(> {L['high_fence']:.0f})")
+                   f"max {L['max']:.0f}); outliers {L['short']} short (< {max(0, L['low_fence']):.0f}{_eg(h, 'short')}), "
+                   f"{L['long']} long (> {L['high_fence']:.0f}{_eg(h, 'long')})")
             yield (f"{indent}  template collapse: {c['distinct']} distinct strategies for {c['frames_with_text']} frames; "
                    f"the 10 most common cover {_pct(c['top10_share'])}; exact duplicates {_pct(c['exact_duplicate_share'])}; "
-                   f"near-duplicates (cosine >= {c['near_threshold']}, {c['method']}) {_pct(c['near_duplicate_share'])}")
+                   f"near-duplicates (cosine >= {c['near_threshold']}, {c['method']}) {_pct(c['near_duplicate_share'])}"
+                   + "".join(f"; e.g. {e['key']} ~ {e['neighbour_key']} (cosine {e['cosine']:.3f})"
+                             for e in h.examples.get("near_duplicate", [])[:1]))
             if c["top"]:
                 top = c["top"][0]
                 yield f"{indent}  most common ({top['frames']} frames, e.g. {top['example_key']}): {_short(top['text'])}"
@@ -97,8 +102,7 @@ def set_text(s: SetQuality, indent: str = "  ") -> Iterable[str]:
                 yield f"{indent}  {reason}: {e['key']}: {_short(e['text'])}"
     k = s.contradictions
     if k is not None:
-        parts = [f"{cat} {k.categories[cat]['contradicting']}/{k.categories[cat]['read']} "
-                 f"({_pct(k.categories[cat]['rate'])})" for cat in CATEGORIES]
+        parts = [f"{cat} {v['contradicting']}/{v['read']} ({_pct(v['rate'])})" for cat, v in k.categories.items()]
         yield (f"{indent}contradictions (commands against their own strategy; contradicting / frames whose strategy "
                f"says something): {', '.join(parts)}")
         for cat, exs in k.examples.items():
@@ -109,8 +113,7 @@ def set_text(s: SetQuality, indent: str = "  ") -> Iterable[str]:
     if f is not None:
         has_ref = any("reference_change_rate" in v for v in f.categories.values())
         parts = []
-        for cat in CATEGORIES:
-            v = f.categories[cat]
+        for cat, v in f.categories.items():
             if not v["pairs"]:
                 continue
             part = f"{cat} {_pct(v['change_rate'])} / {_pct(v['aba_rate'])}"
@@ -119,13 +122,24 @@ def set_text(s: SetQuality, indent: str = "  ") -> Iterable[str]:
             parts.append(part)
         yield (f"{indent}flicker ({f.ordered} frames in {f.scenes} scenes; change rate / A->B->A rate between "
                f"consecutive frames): {', '.join(parts) or 'no consecutive frames'}")
+        for cat, exs in f.examples.items():
+            yield (f"{indent}  {cat} A->B->A: " + ", ".join(f"{e['key']} ({e['before']} -> {e['option']} -> {e['after']})"
+                                                          for e in exs[:2]))
     g = s.grounding
     if g is not None:
-        yield (f"{indent}grounding against the 3D boxes ({g.frames} frames): mention precision "
+        unplaced = f"; {g.without_boxes} frames without boxes (no ego pose or calibration), left out" \
+            if g.without_boxes else ""
+        yield (f"{indent}grounding against the 3D boxes ({g.frames} frames{unplaced}): mention precision "
                f"{_pct(g.mention_precision)} ({g.grounded}/{g.mentions}; {g.hallucinations.num_rows} hallucinated), "
                f"closest in-lane object named {_pct(g.closest_recall)} ({g.closest_named}/{g.closest_frames})")
-        per = [(f"{m} {v['grounded']}/{v['mentions']} grounded" if v["mentions"] else f"{m} never named")
-               + (f", closest in lane {v['closest_frames']}x, named {v['closest_named']}" if v.get("closest_frames") else "")
+        if g.hallucinations.num_rows:
+            yield f"{indent}  hallucinated: " + ", ".join(f"{r['key']} ({r['mention']})"
+                                                         for r in g.hallucinations.slice(0, 2).to_pylist())
+        # mentions count the class's own words; "named" in the closest-object part counts its group's too
+        # ("vehicle" names a car), so a class can be "not named itself" yet named as the closest object
+        per = [(f"{m}: {v['grounded']}/{v['mentions']} mentions grounded" if v["mentions"] else f"{m}: not named itself")
+               + (f", closest in lane in {v['closest_frames']} frames, named there (its word or group) in "
+                  f"{v['closest_named']}" if v.get("closest_frames") else "")
                for m, v in g.classes.items()]
         if per:
             yield f"{indent}  per class: {'; '.join(per)}"
@@ -149,6 +163,12 @@ def blind_text(pairs: Sequence[dict[str, Any]]) -> Iterable[str]:
                 yield f"  {cat}: the blank image gives the same answer on {_pct(v['same_answer'])} of {v['frames']} frames"
 
 
+def _eg(h: Any, reason: str, sep: str = ", ") -> str:
+    """", e.g. KEY, KEY": the first two example keys of a health reason (nothing when none)."""
+    keys = [e["key"] for e in h.examples.get(reason, [])[:2]]
+    return f"{sep}e.g. {', '.join(keys)}" if keys else ""
+
+
 def _short(text: str | None, width: int = 160) -> str:
     if text is None:
         return "(no text)"
@@ -166,17 +186,20 @@ def prompt_text(info: dict[str, Any]) -> str | None:
 
 
 def set_quality(rows: QualityRows, set_id: str, info: dict[str, Any], sections: Sequence[str], *,
-                reference: bool = False, boxes: Boxes | None = None, embeddings: bool = True,
-                frames: bool = True) -> SetQuality:
+                reference: bool = False, boxes: Boxes | None = None, no_boxes: str | None = None,
+                categories: Sequence[str] | None = None, embeddings: bool = True, frames: bool = True) -> SetQuality:
     """The asked ``sections`` of one set, from a rows table (``realad eval`` passes the one it joined);
-    ``frames=False``: counts and examples, not every flagged frame (what the text output needs)."""
+    ``frames=False``: counts and examples, not every flagged frame (what the text output needs).
+    ``no_boxes``: why there are no ``boxes`` (the grounding's "not computed" reason); ``categories``
+    (default all) narrows contradictions and flicker to those categories."""
     q = SetQuality(set_id, info)
     if "health" in sections:
         q.health = health(rows, set_id, prompt=prompt_text(info), embeddings=embeddings, frames=frames)
+    cats = tuple(categories or CATEGORIES)
     if "contradictions" in sections:
-        q.contradictions = contradictions(rows, set_id, frames=frames)
+        q.contradictions = _narrowed(contradictions(rows, set_id, frames=frames), cats)
     if "flicker" in sections:
-        fl = flicker(rows, set_id, reference=reference, frames=frames)
+        fl = _narrowed(flicker(rows, set_id, reference=reference, frames=frames), cats)
         if fl.ordered:
             q.flicker = fl
         else:
@@ -184,10 +207,20 @@ def set_quality(rows: QualityRows, set_id: str, info: dict[str, Any], sections: 
                                    "Bench2Drive meta.clip/frame_idx)"
     if "grounding" in sections:
         if boxes is None:
-            q.skipped["grounding"] = "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes"
+            q.skipped["grounding"] = no_boxes or "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes"
         else:
             q.grounding = grounding(rows, set_id, boxes)
     return q
+
+
+def _narrowed(part: Any, cats: Sequence[str]) -> Any:
+    """A contradictions or flicker result kept to ``cats`` (figures, examples and listed frames)."""
+    if set(cats) >= set(CATEGORIES):
+        return part
+    part.categories = {c: v for c, v in part.categories.items() if c in cats}
+    part.examples = {c: v for c, v in part.examples.items() if c in cats}
+    part.frames = part.frames.filter(pc.is_in(part.frames.column("category"), value_set=pa.array(list(cats))))
+    return part
 
 
 def blind_pairs(infos: dict[str, dict[str, Any]], ids: Sequence[str]) -> list[tuple[str, str]]:

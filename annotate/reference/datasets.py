@@ -217,6 +217,8 @@ def compute_reference(root: str | os.PathLike, source: str, constants: Rules | d
     if source == "bench2drive":
         source_options = {**source_options, "read_anno": True}
     src = open_source(source, root, **source_options)
+    if source == "nuscenes":  # the version read, default or not: grounding reads the boxes of the same tables
+        source_options = {**source_options, "version": src.version}
     rows = nuscenes_rows(src, rules) if source == "nuscenes" else bench2drive_rows(src, rules)
     info = {"format": FORMAT, "dataset": source, "root": str(Path(root).resolve()),
             "source_options": {k: v for k, v in source_options.items() if k != "read_anno"},
