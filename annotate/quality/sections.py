@@ -135,14 +135,15 @@ def set_text(s: SetQuality, indent: str = "  ") -> Iterable[str]:
         if g.hallucinations.num_rows:
             yield f"{indent}  hallucinated: " + ", ".join(f"{r['key']} ({r['mention']})"
                                                          for r in g.hallucinations.slice(0, 2).to_pylist())
-        # mentions count the class's own words; "named" in the closest-object part counts its group's too
-        # ("vehicle" names a car), so a class can be "not named itself" yet named as the closest object
-        per = [(f"{m}: {v['grounded']}/{v['mentions']} mentions grounded" if v["mentions"] else f"{m}: not named itself")
-               + (f", closest in lane in {v['closest_frames']} frames, named there (its word or group) in "
-                  f"{v['closest_named']}" if v.get("closest_frames") else "")
+        # mentions count the class's own words; "named" as the closest object counts its group's too
+        # ("vehicle" names a car): a class with no mention of its own can still be named there
+        per = [(f"{m}: {v['grounded']}/{v['mentions']} mentions grounded" if v["mentions"]
+                else f"{m}: no mention of its own")
+               + (f", closest in lane in {v['closest_frames']} frames, named in {v['closest_named']}"
+                  if v.get("closest_frames") else "")
                for m, v in g.classes.items()]
         if per:
-            yield f"{indent}  per class: {'; '.join(per)}"
+            yield f"{indent}  per class (\"named\": by its word or its group's, e.g. \"vehicle\" for a car): {'; '.join(per)}"
     for name, why in s.skipped.items():
         yield f"{indent}{name}: not computed ({why})"
 

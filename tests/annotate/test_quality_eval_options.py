@@ -158,6 +158,6 @@ def test_the_text_output_names_example_keys_for_every_family(planted):
     assert any(f"e.g. {k} ~ " in collapse for k in twins)
     (health,) = [ln for ln in text.splitlines() if "strategy health" in ln]
     assert "cut by max_new_tokens 2 " in health and all(k in health for k in qs.truncated(keys))
-    (per,) = [ln for ln in text.splitlines() if "per class:" in ln]
-    assert "car: " in per and "mentions grounded" in per and "named there (its word or group)" in per
-    assert "never named" not in per
+    (per,) = [ln for ln in text.splitlines() if "per class (" in ln]
+    assert '"named": by its word or its group\'s, e.g. "vehicle" for a car' in per
+    assert "car: " in per and "mentions grounded" in per and "never named" not in per
