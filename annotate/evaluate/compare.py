@@ -284,7 +284,7 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
              categories: Sequence[str] | None = None, reference_info: dict[str, Any] | None = None,
              sections: Sequence[str] | None = None, boxes: Boxes | None = None,
              dataset_root: str | os.PathLike | None = None, version: str | None = None,
-             grounding_required: bool | None = None, embeddings: bool = True, frames: bool = True) -> EvalReport:
+             required: Sequence[str] | None = None, embeddings: bool = True, frames: bool = True) -> EvalReport:
     """Each annotation set of ``store`` (or only ``set_id``, a unique prefix works) against ``reference``,
     and the quality sections of :mod:`annotate.quality`, from one pass over the store.
 
@@ -302,8 +302,9 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
     read from ``dataset_root`` or else the reference's dataset root when it is a nuScenes folder on this
     machine, with the nuScenes ``version`` the reference records (or ``version``; never a default).
     When the boxes cannot be had, grounding is skipped with the reason in the set's ``skipped``, or
-    refused (:class:`annotate.quality.QualityError`) when ``sections`` names it (``grounding_required``
-    says otherwise).
+    refused (:class:`annotate.quality.QualityError`) when it is ``required``: a section that must be
+    computed, for at least one set, or the call is refused saying why (default: the ``sections``
+    named; ``realad eval --section flicker`` on frames without a time is an error, not a silence).
     ``categories`` narrows the agreement, contradictions and flicker alike.
     ``embeddings=False`` skips the near-duplicate search; ``frames=False`` keeps the quality sections to
     counts and examples (every flagged frame is listed only with ``frames``: ``--json``, ``--list``).
@@ -315,7 +316,8 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
     cats = _check_categories(categories)
     secs = check_sections(sections)
     quality_secs = [x for x in secs if x in SECTIONS]
-    explicit = (sections is not None and "grounding" in secs) if grounding_required is None else grounding_required
+    required = tuple(secs if sections is not None else ()) if required is None else tuple(required)
+    explicit = "grounding" in required
     st, owned = _open(store)
     try:
         ids = _sets_to_evaluate(st, set_id)
@@ -328,7 +330,9 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
                     raise
                 boxes, why = (boxes, None) if boxes is not None or "grounding" not in quality_secs else \
                     _grounding_boxes(dataset_root, [], None, version, explicit)
-                return _without_reference(st, ids, infos, quality_secs, cats, boxes, why, embeddings, frames)
+                report = _without_reference(st, ids, infos, quality_secs, cats, boxes, why, embeddings, frames)
+                _check_required({r.set_id: r.quality for r in report.sets if r.quality is not None}, required)
+                return report
             reference_info = {**stored, **(reference_info or {})}
         ref = check_reference(reference)
         datasets = sorted(set(pc.unique(ref.column("dataset").drop_null()).to_pylist()))
@@ -354,12 +358,21 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
                 if "agreement" in secs else []
             quality, blind = _quality(joined.rows, ids, infos, quality_secs, reference=True, boxes=boxes,
                                       no_boxes=why, categories=cats, embeddings=embeddings, frames=frames)
+        _check_required(quality, required)
         for r in reports:
             r.quality = quality.get(r.set_id)
         return EvalReport(str(st.root), info, reports, paired, blind)
     finally:
         if owned:
             st.close()
+
+
+def _check_required(quality: dict[str, SetQuality], required: Sequence[str]) -> None:
+    """Refuse, in one line, a required section that no set could compute (each set said why in ``skipped``)."""
+    for name in required:
+        whys = [q.skipped[name] for q in quality.values() if name in q.skipped]
+        if quality and len(whys) == len(quality):
+            raise QualityError(f"{name} cannot be computed: {whys[0]}")
 
 
 def _without_reference(st: Store, ids: Sequence[str], infos: dict[str, dict[str, Any]], secs: Sequence[str],
@@ -395,7 +408,7 @@ def quality(store: str | os.PathLike | Store, set_id: str | None = None, *, sect
     info = None if reference is None else \
         {k: v for k, v in reference_info(reference).items() if k in ("root", "source_options", "rules")}
     return evaluate(store, reference, set_id, sections=secs, dataset_root=dataset_root, version=version,
-                    reference_info=info, grounding_required=bool(sections) and "grounding" in secs,
+                    reference_info=info, required=secs if sections else (),
                     embeddings=embeddings)
 
 

@@ -206,7 +206,7 @@ def collect_report(st: Store, *, sets: Sequence[str] | None = None, sample: int 
     if chosen:  # agreement against the reference when one is given; the quality sections always
         only = chosen[0] if len(chosen) == 1 else None
         report = evaluate(st, reference, only, reference_info=reference_info,
-                          sections=None if reference is not None else SECTIONS, grounding_required=False,
+                          sections=None if reference is not None else SECTIONS, required=(),
                           frames=False)  # the page says why a section is missing; it never refuses for one
         quality = {s.set_id: s.quality for s in report.sets if s.set_id in chosen}
         add_health(stats, {sid: q.health for sid, q in quality.items() if q is not None})  # as realad stats

@@ -161,3 +161,18 @@ def test_the_text_output_names_example_keys_for_every_family(planted):
     (per,) = [ln for ln in text.splitlines() if "per class (" in ln]
     assert '"named": by its word or its group\'s, e.g. "vehicle" for a car' in per
     assert "car: " in per and "mentions grounded" in per and "never named" not in per
+
+
+def test_section_flicker_asked_for_on_frames_without_a_time_is_one_error_line(tmp_path):
+    from store_rows import ENCODER, make_rows
+
+    from schemas import rows_to_table
+    from store import StoreWriter
+
+    StoreWriter(tmp_path / "s", embedding_dim=8, encoder_id=ENCODER, run_id="r").write(
+        rows_to_table(make_rows(["a", "b", "c"], 8), 8, ENCODER))  # folder rows: no scene, no time
+    line = _error_line(_realad("eval", tmp_path / "s", "--section", "flicker"))
+    assert line.startswith("error: flicker cannot be computed: no frame has a scene and a time")
+    out = _realad("eval", tmp_path / "s")  # part of "all": skipped, saying why
+    assert out.exit_code == 0, out.output
+    assert "flicker: not computed (no frame has a scene and a time" in out.output
