@@ -15,10 +15,12 @@ import pyarrow.compute as pc
 
 from annotate.evaluate.metrics import Paired, figures, mcnemar_p
 from annotate.evaluate.results import DISAGREEMENT_SCHEMA, CategoryReport, EvalReport, SetReport
+from annotate.quality.bench2drive_boxes import bench2drive_boxes
 from annotate.quality.blind import blind_comparison
 from annotate.quality.grounding import Boxes, nuscenes_boxes
 from annotate.quality.rows import QualityRows
 from annotate.quality.sections import (
+    NO_BOXES,
     SECTIONS,
     QualityError,
     SetQuality,
@@ -238,24 +240,34 @@ def stored_reference(st: Store) -> tuple[pa.Table, dict[str, Any]]:
 
 
 def _grounding_boxes(root: str | os.PathLike | None, datasets: Sequence[str], recorded: str | None,
-                     version: str | None, explicit: bool) -> tuple[Boxes | None, str | None]:
-    """The nuScenes boxes under ``root`` (the dataset the reference was computed from, or the one given),
-    or None and why not: a one-line reason ``realad eval`` prints as the section's "not computed" line,
+                     version: str | None, explicit: bool, st: Store | None = None) -> tuple[Boxes | None, str | None]:
+    """The 3D boxes under ``root`` (the dataset the reference was computed from, or the one given), or
+    None and why not: a one-line reason ``realad eval`` prints as the section's "not computed" line,
     or raises as a :class:`QualityError` when the user asked for grounding by name (``explicit``).
 
-    The nuScenes version is the one the reference recorded (``recorded``) or the one given
-    (``version``); never a default: a v1.0-trainval dataset read as v1.0-mini would ground nothing.
+    nuScenes (the reference's dataset, or no reference): the version is the one the reference
+    recorded (``recorded``) or the one given (``version``); never a default: a v1.0-trainval dataset
+    read as v1.0-mini would ground nothing. Bench2Drive (a reference of that dataset): the anno files
+    of the store's Bench2Drive frames (``st``), one gzip JSON each.
     """
     why = None
+    b2d = list(datasets) == ["bench2drive"]
     if version and recorded and version != recorded:
         raise QualityError(f"--version {version} but the reference was computed from {recorded}; give the "
                            "reference's version or recompute the reference")
-    if datasets and list(datasets) != ["nuscenes"]:
-        why = f"grounding reads nuScenes 3D boxes; the reference is for {', '.join(datasets)}"
+    if datasets and not b2d and list(datasets) != ["nuscenes"]:
+        why = f"grounding reads the 3D boxes of nuScenes or Bench2Drive; the reference is for {', '.join(datasets)}"
     elif root is None:
-        why = "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes"
+        why = NO_BOXES
     elif not os.path.isdir(root):
-        why = f"the dataset root {root} is not a folder on this machine: give --reference-root ROOT --source nuscenes"
+        why = (f"the dataset root {root} is not a folder on this machine: give --reference-root ROOT --source "
+               "nuscenes (or bench2drive)")
+    elif b2d and st is not None:
+        try:
+            keys = st.sql("SELECT DISTINCT key FROM annotations WHERE source = 'bench2drive'").column("key")
+            return bench2drive_boxes(root, keys.to_pylist()), None
+        except RealadError as exc:  # no clip under the root, ...
+            why = f"the dataset's 3D boxes cannot be read: {exc}"
     elif not (version or recorded):
         why = (f"the reference does not record which nuScenes version it read under {root}: give --version "
                "(e.g. v1.0-trainval)")
@@ -343,7 +355,7 @@ def evaluate(store: str | os.PathLike | Store, reference: pa.Table | None, set_i
             recorded = ((reference_info or {}).get("source_options")  # what describes it, else what it records
                         or _recorded(reference).get("source_options") or {}).get("version")
             boxes, why = _grounding_boxes(dataset_root or (reference_info or {}).get("root"), datasets,
-                                          recorded, version, explicit)
+                                          recorded, version, explicit, st)
         with closing(_Joined(st, ids, ref, cats)) as joined:
             _check_dataset(joined.sources(), datasets)
             reports = [joined.report(sid, infos.get(sid, {}), "the reference") for sid in ids]
@@ -400,16 +412,26 @@ def quality(store: str | os.PathLike | Store, set_id: str | None = None, *, sect
     ``reference`` (None: the store's own, if it keeps one) adds the reference's flicker beside the
     set's and the blind baseline's agreements; ``dataset_root`` with ``source="nuscenes"`` adds
     grounding against its boxes (:func:`annotate.quality.grounding.nuscenes_boxes`), read with the
-    nuScenes ``version`` the reference records, or ``version`` (needed without such a reference).
+    nuScenes ``version`` the reference records, or ``version`` (needed without such a reference);
+    with ``source="bench2drive"``, against the anno files' boxes of the store's frames
+    (:func:`annotate.quality.bench2drive_boxes.bench2drive_boxes`).
     """
     secs = [x for x in check_sections(sections) if x in SECTIONS]
-    if "grounding" in secs and dataset_root is not None and source != "nuscenes":
-        raise QualityError(f"grounding reads nuScenes boxes; source {source!r} has none here")
+    if "grounding" in secs and dataset_root is not None and source not in ("nuscenes", "bench2drive"):
+        raise QualityError(f"grounding reads the boxes of nuScenes or Bench2Drive; source {source!r} has none")
     info = None if reference is None else \
         {k: v for k, v in reference_info(reference).items() if k in ("root", "source_options", "rules")}
-    return evaluate(store, reference, set_id, sections=secs, dataset_root=dataset_root, version=version,
-                    reference_info=info, required=secs if sections else (),
-                    embeddings=embeddings)
+    st, owned = _open(store)
+    try:
+        boxes = None
+        if source == "bench2drive" and dataset_root is not None and "grounding" in secs:
+            boxes, _ = _grounding_boxes(dataset_root, ["bench2drive"], None, None, True, st)
+        return evaluate(st, reference, set_id, sections=secs, dataset_root=dataset_root, version=version,
+                        reference_info=info, required=secs if sections else (), boxes=boxes,
+                        embeddings=embeddings)
+    finally:
+        if owned:
+            st.close()
 
 
 def compare_sets(store: str | os.PathLike | Store, set_id: str, against_set: str, *,

@@ -21,7 +21,7 @@ the lane). In view, in the lane and the ranges are then as for nuScenes
 (:mod:`annotate.quality.grounding`).
 
 A frame whose anno cannot be read, or has no ego ``world2ego`` or CAM_FRONT calibration, is left
-out of ``samples`` (its mentions are not counted as hallucinations).
+out of ``samples`` (its mentions are not counted as hallucinations) and kept in ``unplaced``.
 """
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ import gzip
 import json
 import os
 from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -125,28 +127,53 @@ def _frame_boxes(anno: Any) -> list[dict[str, Any]] | None:
     return out
 
 
-def bench2drive_boxes(root: str | os.PathLike, keys: Iterable[str] | None = None) -> Boxes:
+#: Frames read per task, and the frame count from which tasks go to a process pool (one per CPU): an
+#: anno is a gzip JSON of every actor around the ego, so the 2M frames of the full set take hours in
+#: one process.
+CHUNK = 2000
+POOL_FROM = 8000
+
+
+def _read_chunk(items: list[tuple[str, str]]) -> list[tuple[str, list[dict[str, Any]] | None]]:
+    """(key, its boxes or None) of each (key, front image path): what a pool worker does."""
+    out = []
+    for key, image_path in items:
+        try:
+            with gzip.open(_anno_path(image_path), "rt", encoding="utf-8") as f:
+                out.append((key, _frame_boxes(json.load(f))))
+        except (OSError, EOFError, ValueError):
+            out.append((key, None))
+    return out
+
+
+def bench2drive_boxes(root: str | os.PathLike, keys: Iterable[str] | None = None, *,
+                      workers: int | None = None) -> Boxes:
     """The detection-class boxes of every Bench2Drive frame under ``root`` (or of ``keys``, as
-    ``v1/<clip>_<idx>``) with where they stand from the ego and CAM_FRONT (see the module docstring)."""
+    ``v1/<clip>_<idx>``) with where they stand from the ego and CAM_FRONT (see the module docstring).
+    From :data:`POOL_FROM` frames on, ``workers`` processes (default: one per CPU) read the anno files."""
     wanted = None if keys is None else set(keys)
+    items = [(f.key, f.image_path) for f in Bench2DriveSource(root).frames() if wanted is None or f.key in wanted]
+    chunks = [items[i:i + CHUNK] for i in range(0, len(items), CHUNK)]
+    workers = workers or os.cpu_count() or 1
+    if len(items) >= POOL_FROM and workers > 1:
+        # spawned, not forked: the parent holds DuckDB's and BLAS's threads
+        with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=get_context("spawn")) as pool:
+            results = list(pool.map(_read_chunk, chunks))
+    else:
+        results = [_read_chunk(c) for c in chunks]
     cols: dict[str, list] = {f.name: [] for f in BOX_SCHEMA}
     samples: set[str] = set()
-    for frame in Bench2DriveSource(root).frames():
-        if wanted is not None and frame.key not in wanted:
-            continue
-        try:
-            with gzip.open(_anno_path(frame.image_path), "rt", encoding="utf-8") as f:
-                found = _frame_boxes(json.load(f))
-        except (OSError, EOFError, ValueError):
-            found = None
+    unplaced: set[str] = set()
+    for key, found in (r for chunk in results for r in chunk):
         if found is None:
+            unplaced.add(key)
             continue
-        samples.add(frame.key)
+        samples.add(key)
         for box in found:
-            cols["key"].append(frame.key)
+            cols["key"].append(key)
             for name, value in box.items():
                 cols[name].append(value)
-    return Boxes(pa.table(cols, schema=BOX_SCHEMA), samples, "bench2drive")
+    return Boxes(pa.table(cols, schema=BOX_SCHEMA), samples, "bench2drive", unplaced)
 
 
-__all__ = ["bench2drive_boxes", "bench2drive_class"]
+__all__ = ["CHUNK", "POOL_FROM", "bench2drive_boxes", "bench2drive_class"]

@@ -27,6 +27,8 @@ from schemas.errors import RealadError
 SECTIONS: tuple[str, ...] = ("health", "contradictions", "flicker", "grounding")
 #: What ``realad eval --section`` picks among: the agreement with the reference, then the quality sections.
 ALL_SECTIONS: tuple[str, ...] = ("agreement", *SECTIONS)
+#: Why grounding is not computed when no dataset root was given or recorded.
+NO_BOXES = "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes (or bench2drive)"
 #: What needs no reference and no dataset (``realad eval`` on a folder or manifest store).
 NO_REFERENCE_SECTIONS: tuple[str, ...] = ("health", "contradictions")
 
@@ -208,7 +210,7 @@ def set_quality(rows: QualityRows, set_id: str, info: dict[str, Any], sections: 
                                    "Bench2Drive meta.clip/frame_idx)"
     if "grounding" in sections:
         if boxes is None:
-            q.skipped["grounding"] = no_boxes or "needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes"
+            q.skipped["grounding"] = no_boxes or NO_BOXES
         else:
             q.grounding = grounding(rows, set_id, boxes)
     return q
@@ -238,5 +240,5 @@ def blind_pairs(infos: dict[str, dict[str, Any]], ids: Sequence[str]) -> list[tu
     return out
 
 
-__all__ = ["ALL_SECTIONS", "NO_REFERENCE_SECTIONS", "QualityError", "SECTIONS", "SetQuality", "blind_pairs",
+__all__ = ["ALL_SECTIONS", "NO_BOXES", "NO_REFERENCE_SECTIONS", "QualityError", "SECTIONS", "SetQuality", "blind_pairs",
            "blind_text", "check_sections", "set_quality", "set_text"]

@@ -91,6 +91,7 @@ def test_frames_without_calibration_or_readable_anno_are_not_samples(tmp_path):
     _write(tmp_path, {0: no_cam, 1: no_ego, 2: "{not json", 3: _frame(), 4: [1, 2]})
     boxes = bench2drive_boxes(tmp_path)
     assert boxes.samples == {f"{CLIP}_3"} and boxes.table.num_rows == 0  # frame 3: calibrated, nobody around
+    assert boxes.unplaced == {f"{CLIP}_{i}" for i in (0, 1, 2, 4)}
     assert bench2drive_boxes(tmp_path, keys=[f"{CLIP}_0"]).samples == set()
 
 
@@ -106,3 +107,77 @@ def test_frames_without_calibration_or_readable_anno_are_not_samples(tmp_path):
 ])
 def test_actor_types_onto_detection_classes(type_id, cls, want):
     assert bench2drive_class(type_id, cls) == want
+
+
+def _b2d_store(tmp_path, texts: dict[int, str]):
+    """A real store of Bench2Drive rows (one per frame index of ``texts``), commands all 'keep going'."""
+    import json as _json
+
+    import prompts
+    from schemas import format_command, onehot, rows_to_table, set_identity
+    from store import StoreWriter
+
+    commands = {"direction": "CONTINUE_STRAIGHT", "lane": "KEEP_LANE", "speed": "MAINTAIN_SPEED",
+                "emergency": "NO_ACTION"}
+    ident = set_identity(model_id="test/model", model_key="test/model", backend="hf", command_mode="free",
+                         strategy_prompt_id="paper_strategy", strategy_prompt_sha256=prompts.load_prompt("paper_strategy").sha256,
+                         command_prompt_id="paper_command", command_prompt_sha256="c" * 64, encoder_id="test/encoder")
+    rows = []
+    for i, text in texts.items():
+        emb = np.random.default_rng(i).standard_normal(8).astype(np.float32)
+        rows.append({"key": f"{CLIP}_{i}", "source": "bench2drive", "meta": _json.dumps({"clip": CLIP, "frame_idx": i}),
+                     "image_path": str(tmp_path / "b2d" / CLIP / "camera" / "rgb_front" / f"{i:05d}.jpg"), **ident,
+                     "run_id": "b2d", "strategy_text": text, "strategy_valid": True, "strategy_error": None,
+                     "strategy_embedding": emb / np.linalg.norm(emb), "strategy_raw": [text], "strategy_attempts": 1,
+                     "strategy_seeds": [None], "command_valid": True, "command_raw": [format_command(commands)],
+                     "command_onehot": onehot(commands), "command_attempts": 1, "command_seeds": [None], **commands})
+    store = tmp_path / "store"
+    StoreWriter(store, embedding_dim=8, encoder_id="test/encoder", run_id="b2d").write(rows_to_table(rows, 8, "test/encoder"))
+    return store
+
+
+def test_realad_eval_grounds_a_bench2drive_store_against_its_anno_boxes(tmp_path):
+    from typer.testing import CliRunner
+
+    from annotate.cli import app
+
+    car = [("vehicle.tesla.model3", "vehicle", 12.0, 0.3, {"num_points": 50})]
+    no_cam = _frame(actors=car)
+    del no_cam["sensors"]
+    _write(tmp_path / "b2d", {0: _frame(actors=car), 1: _frame(actors=car), 2: no_cam, 3: _frame(actors=car)})
+    p = "When driving in the current scenario, the driving decision-making thinking process is: "
+    store = _b2d_store(tmp_path, {
+        0: p + "a car drives ahead in the ego lane, so keep the lane and maintain the current speed.",  # grounded
+        1: p + "a pedestrian is crossing ahead, so keep the lane and maintain the current speed.",  # hallucinated
+        2: p + "a bus is ahead, so keep the lane and maintain the current speed.",  # no calibration: left out
+        3: p + "the road is clear, so keep the lane and maintain the current speed.",  # misses the car in its lane
+    })
+    out = CliRunner().invoke(app, ["eval", str(store), "--reference-root", str(tmp_path / "b2d"),
+                                   "--source", "bench2drive", "--json"])
+    assert out.exit_code == 0, out.output
+    (s,) = json.loads(out.output)["sets"]
+    g = s["quality"]["grounding"]
+    # frames 0, 1 and 3 have the car in their lane; only frame 0 names it
+    assert (g["mentions"], g["grounded"], g["closest_frames"], g["closest_named"]) == (2, 1, 3, 1)
+    assert g["hallucinations"] == [{"key": f"{CLIP}_1", "mention": "pedestrian"}]
+    assert [(m["key"], m["cls"]) for m in g["missed"]] == [(f"{CLIP}_1", "car"), (f"{CLIP}_3", "car")]
+    assert g["frames_without_boxes"] == 1
+    # the notebook call gives the same figures, without a reference
+    from annotate.evaluate import quality
+
+    (nb,) = quality(store, dataset_root=tmp_path / "b2d", source="bench2drive").sets
+    assert nb.quality.grounding.to_dict(keys=True)["hallucinations"] == g["hallucinations"]
+    assert (nb.quality.grounding.mentions, nb.quality.grounding.closest_frames) == (2, 3)
+
+
+def test_a_process_pool_reads_the_same_boxes(tmp_path, monkeypatch):
+    import annotate.quality.bench2drive_boxes as b2d
+
+    car = [("vehicle.tesla.model3", "vehicle", 12.0, 0.3, {}), ("walker.pedestrian.0001", "walker", 9.0, 3.0, {})]
+    _write(tmp_path, {i: _frame(yaw=10.0 * i, actors=car) if i != 3 else "{cut" for i in range(7)})
+    serial = bench2drive_boxes(tmp_path)
+    monkeypatch.setattr(b2d, "POOL_FROM", 1)
+    monkeypatch.setattr(b2d, "CHUNK", 2)  # 4 tasks over 2 spawned workers
+    pooled = bench2drive_boxes(tmp_path, workers=2)
+    assert pooled.table.equals(serial.table) and serial.table.num_rows == 12
+    assert pooled.samples == serial.samples and pooled.unplaced == serial.unplaced == {f"{CLIP}_3"}

@@ -65,7 +65,7 @@ def test_without_a_reference_grounding_is_skipped_with_its_reason(planted):
     _, store, _ = planted
     out = _realad("eval", store)
     assert out.exit_code == 0, out.output
-    assert "grounding: not computed (needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes)" \
+    assert "grounding: not computed (needs the dataset's 3D boxes: give --reference-root ROOT --source nuscenes (or bench2drive))" \
         in out.output
 
 
