@@ -1,7 +1,7 @@
 """Benchmark: ``realad eval`` (annotate.evaluate) on a large store, against pandas + scikit-learn in the same run,
 and what the quality sections (annotate.quality) add to it.
 
-    python -m bench.evaluate [--quick] [--frames N]
+    python -m bench.evaluate [--quick] [--frames N] [--distinct-texts]
 
 A store of ``--frames`` synthetic nuScenes-like rows (bench.store's rows: 2% invalid, commands drawn
 at random) and a reference over the same keys, in the shape ``realad reference`` writes: 5% of the
@@ -9,7 +9,11 @@ keys absent, 5% of the speeds null (scene ends), lane null throughout (nuScenes)
 value the annotation's in 70% of the frames, a random option otherwise.
 
 Every row carries a nuScenes-like ``meta`` (40 frames a scene, 2 Hz timestamps), so flicker has
-frames in order; strategies are bench.store's (64 distinct texts per 100k rows: a collapsed store).
+frames in order; strategies are bench.store's (64 distinct texts per 100k rows: a collapsed store), or
+with ``--distinct-texts`` one of its own per frame (:func:`distinct_strategies`: the paper's opening,
+then templated sentences with varied road, object, distance, manoeuvre, speed and caution, 30-48
+words after the opening), which is what a VLM writes and what the quality sections' text work
+(the lexicon once per distinct text, near-duplicates over every distinct embedding) pays for.
 
 Ours: :func:`annotate.evaluate.evaluate` from an open store, agreement only (``--section
 agreement``: every figure, confusion matrices and the sorted disagreement list), then with every
@@ -50,7 +54,44 @@ DIM = 32  # the embedding plays no part in eval; a small one keeps the build sho
 CATS = ("direction", "speed", "emergency")  # nuScenes: no lane reference
 
 
-def build(root: Path, frames: int) -> pa.Table:
+#: ``--distinct-texts``: the parts of a templated strategy, one choice of each per frame (mixed radix of a
+#: scrambled frame index, so no two frames of a store under 27.6M frames share a text): 30-42 words.
+_PARTS: tuple[tuple[str, ...], ...] = (
+    ("The road ahead is", "The street in front is", "The two-lane road is", "The urban road here is",
+     "The multi-lane avenue is", "The narrow street is"),
+    (" clear", " busy", " wet after rain", " lined with parked cars", " under construction"),
+    (" and a car", " and a truck", " and a bus", " and a cyclist", " and a pedestrian", " and a motorcycle",
+     " and a trailer", " and a traffic cone", " and a barrier", " and a van"),
+    *[()],  # distance, filled below
+    (" Keep the current lane", " Turn left at the intersection", " Turn right at the next junction",
+     " Change to the left lane to pass it", " Change to the right lane", " Continue straight through the junction",
+     " Prepare to turn left after the crosswalk", " Stay in the lane and follow the traffic"),
+    (" and slow down to", " and maintain a steady speed of", " but do not brake, hold", " and accelerate gently to",
+     " then reduce the speed to", " and keep the speed near", " while easing off to", " and come to a stop, then"
+     " resume at"),
+    *[()],  # speed, filled below
+    (". Watch for pedestrians who may cross near the crosswalk.", ". No cyclists are on the right side.",
+     ". Stay alert for vehicles merging from the left.", ". The traffic light ahead is green.",
+     ". Leave a safe gap to the vehicle in front.", ". There are no obstacles in the lane."),
+)
+_DISTANCES = tuple(f" is about {d} metres ahead of the ego vehicle." for d in range(5, 65))
+_SPEEDS = tuple(f" {v} km/h" for v in range(10, 50))
+
+
+def distinct_strategies(start: int, n: int) -> pa.Array:
+    """``--distinct-texts``: frame ``start + i``'s strategy, templated (see :data:`_PARTS`), the paper's opening first."""
+    parts = [p or (_DISTANCES if k == 3 else _SPEEDS) for k, p in enumerate(_PARTS)]
+    radix = np.array([len(p) for p in parts], dtype=np.int64)
+    total = int(np.prod(radix))
+    code = (np.arange(start, start + n, dtype=np.int64) * 1_000_003) % total  # a bijection: 1,000,003 is prime, not 2, 3, 5
+    pieces = ["When driving in the current scenario, the driving decision-making thinking process is: "]
+    for k in range(len(parts) - 1, -1, -1):
+        code, digit = np.divmod(code, radix[k])
+        pieces.insert(1, pa.array(parts[k]).take(pa.array(digit)))
+    return pc.binary_join_element_wise(*pieces, "")
+
+
+def build(root: Path, frames: int, distinct: bool = False) -> pa.Table:
     """Write the store; return the reference table."""
     writer = StoreWriter(root, embedding_dim=DIM, encoder_id=ENCODER, run_id="bench")
     rng = np.random.default_rng(7)
@@ -58,6 +99,10 @@ def build(root: Path, frames: int) -> pa.Table:
     for start in range(0, frames, CHUNK):
         t = synthetic_table(start, min(CHUNK, frames - start), DIM)
         i = np.arange(start, start + t.num_rows)
+        if distinct:
+            j = t.schema.get_field_index("strategy_text")
+            text = pc.if_else(t.column("strategy_valid"), distinct_strategies(start, t.num_rows), pa.nulls(t.num_rows, pa.string()))
+            t = t.set_column(j, "strategy_text", text.cast(t.schema.field(j).type))
         meta = pc.binary_join_element_wise('{"scene_token": "scene-', pa.array((i // 40).astype(str)),
                                            '", "timestamp": ', pa.array((1_533_151_603_547_590 + (i % 40) * 500_000)
                                                                         .astype(str)), "}", "")
@@ -105,6 +150,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="50,000 frames instead of 1,000,000")
     ap.add_argument("--frames", type=int, help="frames in the store")
+    ap.add_argument("--distinct-texts", action="store_true",
+                    help="a strategy of its own for every frame (templated, 30-48 words: what a VLM writes), "
+                         "instead of bench.store's 64 per 100k rows")
     args = ap.parse_args()
     frames = args.frames or (50_000 if args.quick else 1_000_000)
     from annotate.evaluate import (
@@ -113,8 +161,8 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory(prefix="realad-bench-eval-") as tmp:
         t0 = time.perf_counter()
-        ref = build(Path(tmp) / "store", frames)
-        print(f"store: {frames:,} frames, reference {ref.num_rows:,} keys, {os.cpu_count()} CPUs "
+        ref = build(Path(tmp) / "store", frames, args.distinct_texts)
+        print(f"store: {frames:,} frames ({'distinct' if args.distinct_texts else 'bench.store'} strategies), reference {ref.num_rows:,} keys, {os.cpu_count()} CPUs "
               f"(built in {time.perf_counter() - t0:.0f} s)", flush=True)
         with open_store(Path(tmp) / "store") as st:
             st.sql("SELECT count(*) FROM annotations")  # open the connection and views for both sides

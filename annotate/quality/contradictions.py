@@ -1,9 +1,11 @@
 """Strategy-command contradictions: frames whose four commands say otherwise than their own strategy.
 
 No reference is needed: the cue lexicon of :mod:`annotate.quality.lexicon` reads each distinct
-strategy once (what it asserts, negates or only hedges, per category); each distinct combination
-of (strategy, commands) is then judged, and the frames are counted from the rows table
-(:mod:`annotate.quality.rows`) in one GROUP BY.
+strategy once (what it asserts, negates or only hedges, per category;
+:func:`~annotate.quality.lexicon.read_commands_many`: each distinct sentence and clause once, and
+strategies whose cues read the same share one reading); the frames are counted from the rows table
+(:mod:`annotate.quality.rows`) in one GROUP BY per (reading, commands), and each distinct combination
+is judged once.
 
 Per category:
 
@@ -24,7 +26,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from annotate.quality.lexicon import read_commands
+from annotate.quality.lexicon import read_commands_many
 from annotate.quality.rows import QualityRows, storage_order
 from schemas import CATEGORIES
 
@@ -70,76 +72,85 @@ def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Co
     examples, not every contradicting frame."""
     st, p = rows.st, {"s": set_id}
     cats = ", ".join(CATEGORIES)
-    texts = dict(zip(*st.sql(f"SELECT text_id, t FROM {rows.texts(set_id)}").to_pydict().values()))
-    combos = st.sql(f"SELECT text_id, {cats}, count(*) AS n, min(key) AS k FROM {rows.table} "
-                    f"WHERE annotation_set = $s AND command_valid GROUP BY ALL ORDER BY ALL", p).to_pylist()
-    readings: dict[int, Any] = {}
-    stats = {c: {"read": 0, "contradicting": 0} for c in CATEGORIES}
-    rules: list[dict[str, Any]] = []
-    bad: dict[str, list[dict[str, Any]]] = {c: [] for c in CATEGORIES}  # (text_id, option) that contradict
-    seen_rule: dict[tuple[int, str, str], int] = {}  # (text, category, option) -> its rule
-    first: dict[str, list[tuple[str, str, int]]] = {c: [] for c in CATEGORIES}  # smallest key of each combination
-    commanded = mixed = 0
-    for c in combos:
-        commanded += c["n"]
-        r = readings.get(c["text_id"])
-        if r is None:
-            r = readings[c["text_id"]] = read_commands(texts.get(c["text_id"]))
-        mixed += c["n"] if r.mixed else 0
-        verdicts = r.verdicts()
-        for cat in CATEGORIES:
-            if cat not in verdicts:
-                continue
-            stats[cat]["read"] += c["n"]
-            if r.contradicts(cat, c[cat]):
-                stats[cat]["contradicting"] += c["n"]
-                if (c["text_id"], cat, c[cat]) not in seen_rule:
-                    seen_rule[(c["text_id"], cat, c[cat])] = len(rules)
-                    kind, opts = verdicts[cat]
-                    rules.append({"verdict": kind, "options": sorted(opts), "cues": "; ".join(
-                        f"{name} ({mode})" for name, mode in r.cues if mode in ("asserted", "negated"))})
-                    bad[cat].append({"text_id": c["text_id"], "option": c[cat], "rule": len(rules) - 1})
-                first[cat].append((c["k"], c[cat], seen_rule[(c["text_id"], cat, c[cat])]))
-    for cat in CATEGORIES:
-        s_ = stats[cat]
-        s_["rate"] = s_["contradicting"] / s_["read"] if s_["read"] else None
-        s_["rate_of_frames"] = s_["contradicting"] / commanded if commanded else None
-    parts = []
+    texts = st.sql(f"SELECT text_id, t FROM {rows.texts(set_id)}")
+    # each distinct text read once; texts whose cues read the same share one reading (``rd``), and the
+    # frames are counted per (reading, commands): a contradiction depends on nothing else
+    rd, readings = read_commands_many(texts.column("t").to_pylist())
     con = st.connection()
-    for cat in CATEGORIES:
-        if not bad[cat] or not frames:  # without frames: the examples are the combinations' smallest keys
-            continue
-        name = f"_realad_contradicting_{cat}"
-        con.register(name, pa.Table.from_pylist(bad[cat]))
-        try:  # one join on (text, option) per category: a contradiction depends on nothing else
-            parts.append(st.sql(f"SELECT r.key, '{cat}' AS category, r.{cat} AS command, b.rule::INTEGER AS rule, "
-                                f"{CATEGORIES.index(cat)} AS o, r.shard, r.shard_row FROM {rows.table} AS r "
-                                f"JOIN {name} AS b ON r.text_id = b.text_id AND r.{cat} = b.option "
-                                "WHERE r.annotation_set = $s AND r.command_valid"
-                                + ("" if frames else f" ORDER BY r.shard, r.shard_row LIMIT {EXAMPLES}"), p))
-        finally:
-            con.unregister(name)
+    con.register("_realad_text_readings", pa.table({"text_id": texts.column("text_id"),
+                                                    "rd": pa.array(rd, pa.int32())}))
+    try:
+        combos = st.sql(f"SELECT x.rd, {cats}, count(*) AS n FROM {rows.table} AS r "
+                        "JOIN _realad_text_readings AS x USING (text_id) "
+                        f"WHERE r.annotation_set = $s AND r.command_valid GROUP BY ALL ORDER BY ALL", p).to_pylist()
+        stats = {c: {"read": 0, "contradicting": 0} for c in CATEGORIES}
+        rules: list[dict[str, Any]] = []
+        bad: dict[str, list[dict[str, Any]]] = {c: [] for c in CATEGORIES}  # (reading, option) that contradict
+        seen_rule: dict[tuple[int, str, str], int] = {}  # (reading, category, option) -> its rule
+        commanded = mixed = 0
+        verdicts_of: dict[int, dict[str, tuple[str, frozenset[str]]]] = {}
+        for c in combos:
+            commanded += c["n"]
+            r = readings[c["rd"]]
+            mixed += c["n"] if r.mixed else 0
+            verdicts = verdicts_of.get(c["rd"])
+            if verdicts is None:
+                verdicts = verdicts_of[c["rd"]] = r.verdicts()
+            for cat in CATEGORIES:
+                if cat not in verdicts:
+                    continue
+                stats[cat]["read"] += c["n"]
+                if r.contradicts(cat, c[cat]):
+                    stats[cat]["contradicting"] += c["n"]
+                    if (c["rd"], cat, c[cat]) not in seen_rule:
+                        seen_rule[(c["rd"], cat, c[cat])] = len(rules)
+                        kind, opts = verdicts[cat]
+                        rules.append({"verdict": kind, "options": sorted(opts), "cues": "; ".join(
+                            f"{name} ({mode})" for name, mode in r.cues if mode in ("asserted", "negated"))})
+                        bad[cat].append({"rd": c["rd"], "option": c[cat], "rule": len(rules) - 1})
+        for cat in CATEGORIES:
+            s_ = stats[cat]
+            s_["rate"] = s_["contradicting"] / s_["read"] if s_["read"] else None
+            s_["rate_of_frames"] = s_["contradicting"] / commanded if commanded else None
+        parts, first = [], {}
+        for cat in CATEGORIES:
+            if not bad[cat]:
+                continue
+            name = f"_realad_contradicting_{cat}"
+            con.register(name, pa.Table.from_pylist(bad[cat]))
+            try:  # one join on (reading, option) per category
+                join = (f"FROM {rows.table} AS r JOIN _realad_text_readings AS x USING (text_id) "
+                        f"JOIN {name} AS b ON x.rd = b.rd AND r.{cat} = b.option "
+                        "WHERE r.annotation_set = $s AND r.command_valid")
+                # examples: the smallest key of each contradicting (strategy, commands), the smallest first
+                first[cat] = st.sql(f"SELECT min(r.key) AS key, '{cat}' AS category, r.{cat} AS command, "
+                                    f"b.rule::INTEGER AS rule {join} GROUP BY r.text_id, {', '.join(f'r.{c}' for c in CATEGORIES)}, "
+                                    f"b.rule ORDER BY 1 LIMIT {EXAMPLES}", p)
+                if frames:
+                    parts.append(st.sql(f"SELECT r.key, '{cat}' AS category, r.{cat} AS command, b.rule::INTEGER AS rule, "
+                                        f"{CATEGORIES.index(cat)} AS o, r.shard, r.shard_row {join}", p))
+            finally:
+                con.unregister(name)
+    finally:
+        con.unregister("_realad_text_readings")
     listed = _FRAMES_SCHEMA.empty_table()
     if parts:  # in storage order, categories in canonical order
         both = pa.concat_tables(parts)
         order = storage_order(both, both.column("o").to_numpy())
         listed = both.select(["key", "category", "command", "rule"]).take(pa.array(order)).cast(_FRAMES_SCHEMA)
     result = Contradictions(commanded, stats, listed, rules, mixed)
-    for cat in CATEGORIES:  # examples: the smallest keys of the contradicting (strategy, command) pairs
-        picked = sorted(first[cat])[:EXAMPLES]
-        of_cat = pa.table({"key": [k for k, _, _ in picked], "category": [cat] * len(picked),
-                           "command": [o for _, o, _ in picked], "rule": [r for _, _, r in picked]},
-                          schema=_FRAMES_SCHEMA)
+    for cat, of_cat in first.items():  # examples: the smallest keys of the contradicting (strategy, commands)
         if of_cat.num_rows:
-            result.examples[cat] = result.rows(of_cat)
+            result.examples[cat] = result.rows(of_cat.cast(_FRAMES_SCHEMA))
     examples = result.examples
     shown = sorted({e["key"] for exs in examples.values() for e in exs})
     if shown:  # the strategy of each example, for these few keys only
-        text = dict(zip(*st.sql(f"SELECT key, text_id FROM {rows.table} WHERE annotation_set = $s "
-                                "AND list_contains($k, key)", {**p, "k": shown}).to_pydict().values()))
+        text = dict(zip(*st.sql(f"SELECT r.key, x.t FROM {rows.table} AS r LEFT JOIN {rows.texts(set_id)} AS x "
+                                "USING (text_id) WHERE r.annotation_set = $s AND list_contains($k, r.key)",
+                                {**p, "k": shown}).to_pydict().values()))
         for exs in examples.values():
             for e in exs:
-                e["strategy_text"] = texts.get(text.get(e["key"]))
+                e["strategy_text"] = text.get(e["key"])
     return result
 
 

@@ -249,29 +249,103 @@ class Reading:
         return allowed is not None and option not in allowed
 
 
+def _clause_events(clause: str, conditional: bool) -> tuple[tuple[int, str], ...]:
+    """The cues of one clause, in reading order: (index into :data:`COMMAND_CUES`, mode). A clause reads the
+    same wherever it stands (nothing carries over from one clause to the next), which is what lets
+    :func:`read_commands_many` read each distinct clause once."""
+    taken: list[tuple[int, int]] = []
+    out: list[tuple[int, str]] = []
+    for i, cue in enumerate(COMMAND_CUES):
+        for m in cue.regex.finditer(clause):
+            if any(a < m.end() and m.start() < b for a, b in taken):
+                continue  # a longer cue already read these words ("brake hard" is not also "brake")
+            taken.append((m.start(), m.end()))
+            out.append((i, _mode(clause, m.start(), conditional)))
+    return tuple(out)
+
+
+def _fold(events: Iterable[tuple[int, str]]) -> Reading:
+    """The reading of a strategy from its clauses' cues, in order."""
+    r = Reading()
+    for i, mode in events:
+        cue = COMMAND_CUES[i]
+        r.cues.append((cue.name, mode))
+        if mode == "asserted":
+            for cat, opts in cue.allows.items():
+                prev = r.allowed.get(cat)
+                both = opts if prev is None else prev & opts
+                if not both:
+                    r.mixed.add(cat)
+                r.allowed[cat] = both or (prev if prev is not None else opts)
+        elif mode == "negated":
+            for cat, opts in cue.denies.items():
+                r.excluded[cat] = r.excluded.get(cat, frozenset()) | opts
+    return r
+
+
 def read_commands(text: str | None) -> Reading:
     """What ``text`` (a strategy) commits the driver to, per category (see the module docstring)."""
-    r = Reading()
-    for clause, conditional in clauses(body(text)):
-        taken: list[tuple[int, int]] = []
-        for cue in COMMAND_CUES:
-            for m in cue.regex.finditer(clause):
-                if any(a < m.end() and m.start() < b for a, b in taken):
-                    continue  # a longer cue already read these words ("brake hard" is not also "brake")
-                taken.append((m.start(), m.end()))
-                mode = _mode(clause, m.start(), conditional)
-                r.cues.append((cue.name, mode))
-                if mode == "asserted":
-                    for cat, opts in cue.allows.items():
-                        prev = r.allowed.get(cat)
-                        both = opts if prev is None else prev & opts
-                        if not both:
-                            r.mixed.add(cat)
-                        r.allowed[cat] = both or (prev if prev is not None else opts)
-                elif mode == "negated":
-                    for cat, opts in cue.denies.items():
-                        r.excluded[cat] = r.excluded.get(cat, frozenset()) | opts
-    return r
+    return _fold(e for clause, conditional in clauses(body(text)) for e in _clause_events(clause, conditional))
+
+
+#: Cue words: a clause none of whose words starts one of these has no cue (every alternative of every
+#: cue pattern starts with one, checked by tests/annotate/test_quality_lexicon_fast.py), so its cues
+#: need not be looked for.
+_CUE_START_RE = re.compile(
+    r"\b(?:turn|steer|bear|veer|head|swing|make|making|take|taking|do|doing|perform|complet|execut|left|right|"
+    r"chang|switch|mov|merg|shift|overtak|pass|lane|go|goes|going|continu|proceed|driv|keep|travel|carry|stay|"
+    r"straight|remain|maintain|hold|follow|emergency|hard|full|slam|brak|apply|applying|stop|come|comes|coming|"
+    r"came|bring|halt|wait|park|pull|slow|decelerat|reduc|lower|ease|eased|accelerat|speed|increas|rais|pick|"
+    r"gain|steady|constant|unchanged|cruis)")
+
+#: Sentences (with the conditional flag their opening gives) kept by :func:`read_commands_many` at most.
+_CACHE_MAX = 1 << 18
+
+
+def read_commands_many(texts: Iterable[str | None]) -> tuple[list[int], list[Reading]]:
+    """:func:`read_commands` of many strategies: per text, an index into the returned distinct readings.
+
+    The same readings as :func:`read_commands` one by one (tests/annotate/test_quality_lexicon_fast.py),
+    faster where texts share sentences or clauses, as a VLM's strategies do: each distinct sentence is
+    split and each distinct clause read once (a clause with no cue word is not looked into at all), and
+    texts whose cues come out the same, in the same order, share one reading."""
+    sentences: dict[str, tuple[tuple[int, str], ...]] = {}
+    clause_events: dict[tuple[str, bool], tuple[tuple[int, str], ...]] = {}
+    by_events: dict[tuple[tuple[int, str], ...], int] = {}
+    readings: list[Reading] = []
+    out: list[int] = []
+    sub, split, cond_match, clause_split, cue_start = (OPENING_RE.sub, _SENTENCE_RE.split, _CONDITION_RE.match,
+                                                       _CLAUSE_RE.split, _CUE_START_RE.search)
+    for text in texts:
+        events: tuple[tuple[int, str], ...] = ()
+        if text:
+            for sentence in split(" ".join(sub("", text, count=1).lower().split())):
+                got = sentences.get(sentence)
+                if got is None:
+                    got = ()
+                    s = sentence.strip()
+                    if s:
+                        conditional = bool(cond_match(s))
+                        for clause in clause_split(s):
+                            clause = clause.strip()
+                            if not clause or not cue_start(clause):
+                                continue
+                            ev = clause_events.get((clause, conditional))
+                            if ev is None:
+                                if len(clause_events) >= _CACHE_MAX:
+                                    clause_events.clear()
+                                ev = clause_events[(clause, conditional)] = _clause_events(clause, conditional)
+                            got += ev
+                    if len(sentences) >= _CACHE_MAX:
+                        sentences.clear()
+                    sentences[sentence] = got
+                events += got
+        i = by_events.get(events)
+        if i is None:
+            i = by_events[events] = len(readings)
+            readings.append(_fold(events))
+        out.append(i)
+    return out, readings
 
 
 # -- objects -------------------------------------------------------------------------------------------
@@ -330,4 +404,4 @@ def read_objects(text: str | None) -> set[str]:
 
 
 __all__ = ["COMMAND_CUES", "CONDITIONS", "Cue", "DETECTION_CLASSES", "HEDGES", "NEGATORS", "NEGATION_WINDOW",
-           "MENTIONS", "OBJECT_WORDS", "Reading", "VEHICLE_GROUP", "body", "clauses", "read_commands", "read_objects"]
+           "MENTIONS", "OBJECT_WORDS", "Reading", "VEHICLE_GROUP", "body", "clauses", "read_commands", "read_commands_many", "read_objects"]

@@ -1,0 +1,62 @@
+"""The lexicon's fast path (annotate.quality.lexicon.read_commands_many: each distinct sentence and
+clause read once, clauses without a cue word skipped) gives exactly the plain reading of each text,
+on the hand-labelled sentences and on generated strategies."""
+from __future__ import annotations
+
+import random
+
+from quality_sentences import DEV, HELDOUT
+
+from annotate.quality import lexicon
+from annotate.quality.lexicon import COMMAND_CUES, body, clauses, read_commands, read_commands_many
+from bench.evaluate import distinct_strategies
+
+LABELLED = [s for s, _ in DEV + HELDOUT]
+OPENING = "When driving in the current scenario, the driving decision-making thinking process is: "
+PREFIXES = ("", "If the light turns red, ", "Do not ", "Prepare to ", "The car ahead is ", "We ", "No need to ",
+            "Once clear, ", "Then ", "Be ready to ", "Avoid ", "Instead of braking, ")
+
+
+def generated(n: int = 400, seed: int = 0) -> list[str | None]:
+    """Strategies of 1-5 labelled sentences, some with a prefix, cut or joined oddly, with the opening or not."""
+    rng = random.Random(seed)
+    out: list[str | None] = [None, "", "   ", OPENING, "...", "Speed up; slow down! turn left? keep lane."]
+    for _ in range(n):
+        parts = []
+        for s in rng.sample(LABELLED, rng.randint(1, 5)):
+            if rng.random() < 0.3:
+                s = rng.choice(PREFIXES) + s[0].lower() + s[1:]
+            if rng.random() < 0.2:
+                s = s[:rng.randint(1, len(s))]
+            parts.append(s)
+        text = rng.choice((" ", "  ", ", and ", "; ", " so ", "\n")).join(parts)
+        out.append((OPENING if rng.random() < 0.5 else "") + (text.upper() if rng.random() < 0.05 else text))
+    return out
+
+
+def test_fast_path_reads_every_text_as_the_plain_one():
+    texts = LABELLED + generated() + distinct_strategies(0, 300).to_pylist() + LABELLED  # repeats share the caches
+    index, readings = read_commands_many(texts)
+    assert len(index) == len(texts)
+    for text, i in zip(texts, index):
+        assert readings[i] == read_commands(text), text
+    assert len(readings) < len(set(texts))  # texts that read the same share one reading
+
+
+def test_every_cue_match_starts_with_a_cue_word():
+    """What lets the fast path skip a clause with no cue word: every cue found starts where one does."""
+    seen = 0
+    for text in LABELLED + generated(seed=1) + distinct_strategies(10_000, 300).to_pylist():
+        for clause, _ in clauses(body(text)):
+            for cue in COMMAND_CUES:
+                for m in cue.regex.finditer(clause):
+                    seen += 1
+                    assert lexicon._CUE_START_RE.match(clause, m.start()), (cue.name, clause)
+    assert seen > 1000
+
+
+def test_caches_are_bounded(monkeypatch):
+    monkeypatch.setattr(lexicon, "_CACHE_MAX", 4)
+    texts = generated(60, seed=2)
+    index, readings = read_commands_many(texts)
+    assert [readings[i] for i in index] == [read_commands(t) for t in texts]
