@@ -130,18 +130,21 @@ def health(rows: QualityRows, set_id: str, *, prompt: str | None = None, embeddi
     try:
         texts = st.sql(f"""
             WITH b AS (SELECT *, {body} AS body FROM {rows.texts(set_id)}),
-                 c AS (SELECT *, trim(regexp_replace(body, '[^a-z0-9'' ]+', ' ', 'g')) AS clean FROM b),
-                 w AS (SELECT *, CASE WHEN clean = '' THEN [] ELSE string_split_regex(clean, '\\s+') END AS w FROM c)
+                 c AS (SELECT *, trim(regexp_replace(body, '[^a-z0-9'']+', ' ', 'g')) AS clean FROM b),
+                 w AS (SELECT *, CASE WHEN clean = '' THEN [] ELSE string_split(clean, ' ') END AS w FROM c)
             SELECT text_id, t, n, k, valid, shard, shard_row, len(w) AS words,
                    t IS NULL OR NOT regexp_matches(body, '[a-z]{{2}}') AS empty,
                    trim(body, ' .…!?"''`*-_:()[]<>') IN ({placeholders}) OR regexp_full_match(body, '[\\[<(].{{0,40}}[\\]>)]')
                        AS placeholder,
                    {copy_sql} AS prompt_copy,
-                   CASE WHEN len(w) >= {LOOP_MIN_WORDS}
-                        THEN 1 - len(list_distinct(list_transform(range(1, len(w) - 2),
-                                                                  lambda i: array_to_string(w[i:i+3], ' ')))) / (len(w) - 3)
+                   CASE WHEN len(w) >= {LOOP_MIN_WORDS} AND list_unique(w) <= {1 - LOOP_REPEAT_SHARE} * (len(w) - 3) + 4
+                        THEN 1 - list_unique(list_transform(range(1, len(w) - 2),
+                                                            lambda i: w[i] || ' ' || w[i+1] || ' ' || w[i+2] || ' ' || w[i+3]))
+                                 / (len(w) - 3)
                         ELSE 0 END AS rep4
             FROM w ORDER BY k NULLS FIRST""")  # a fixed order: ties in the examples fall the same way every time
+        # rep4 is computed only where it can reach LOOP_REPEAT_SHARE (0 elsewhere: it is read only for loops):
+        # each distinct word but the last three opens a distinct 4-gram, so distinct words <= distinct 4-grams + 3
         cut = st.sql(f"SELECT count(*) FILTER (WHERE strategy_finish = 'length') AS final, "
                      f"count(*) FILTER (WHERE strategy_cut > 0) AS any_attempt, "
                      f"count(*) FILTER (WHERE strategy_finish IS NULL AND has_text) AS unknown "
