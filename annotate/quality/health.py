@@ -191,9 +191,12 @@ def health(rows: QualityRows, set_id: str, *, prompt: str | None = None, embeddi
         take = pa.array(idx)
         emb = st.embeddings_at(texts.column("shard").take(take).to_pylist(),
                                texts.column("shard_row").take(take).to_numpy())  # one row per distinct text
-        ok = np.abs(emb).sum(axis=1) > 0
+        ok = np.ones(len(emb), dtype=bool)  # zero rows (null embeddings) take no part; no (U, D) temporary
+        for start in range(0, len(emb), 1 << 16):
+            ok[start:start + (1 << 16)] = (emb[start:start + (1 << 16)] != 0).any(axis=1)
         idx = idx[ok]
-        found = near_duplicates(emb[ok])
+        found = near_duplicates(emb if ok.all() else emb[ok], overwrite=True)  # one (U, D) array in memory, not three
+        del emb
         near[idx[found.has]] = True
         method = found.method
         best = np.argsort(-found.similarity, kind="stable")[:EXAMPLES]

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from store.errors import BadArgumentError
 from store.memory import normalise_rows
 
 THRESHOLD = 0.98
@@ -47,14 +48,26 @@ class NearDuplicates:
 
 
 def near_duplicates(emb: np.ndarray, threshold: float = THRESHOLD, *, exact_max: int = EXACT_MAX,
-                    seed: int = 0) -> NearDuplicates:
-    """For each row of ``emb`` (U, D) its nearest other row at cosine >= ``threshold`` (see the module doc)."""
+                    seed: int = 0, overwrite: bool = False) -> NearDuplicates:
+    """For each row of ``emb`` (U, D) its nearest other row at cosine >= ``threshold`` (see the module doc).
+
+    ``overwrite=True``: ``emb`` (float32) may be normalised in place, block by block, so that a
+    large one is not copied (2M x 384 float32 is 3 GB)."""
     u = len(emb)
     neighbour = np.full(u, -1, dtype=np.int64)
     similarity = np.zeros(u, dtype=np.float32)
     if u < 2:
         return NearDuplicates(neighbour, similarity, "exact")
-    x = normalise_rows(emb, "stored embedding")
+    if overwrite and emb.dtype == np.float32 and emb.flags.writeable and emb.flags.c_contiguous:
+        x = emb
+        try:
+            for start in range(0, u, 1 << 16):
+                x[start:start + (1 << 16)] = normalise_rows(x[start:start + (1 << 16)], "stored embedding")
+        except BadArgumentError:  # say which rows of the whole (the scaled ones are still not zero)
+            normalise_rows(x, "stored embedding")
+            raise
+    else:
+        x = normalise_rows(emb, "stored embedding")
     if u <= exact_max:
         for start in range(0, u, _BLOCK):
             sims = x[start:start + _BLOCK] @ x.T  # one (block, U) slab of scores at a time

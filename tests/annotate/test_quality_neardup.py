@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from annotate.quality.neardup import near_duplicates
+from store.errors import BadArgumentError
 
 
 def _clusters(seed: int = 1, d: int = 48) -> np.ndarray:
@@ -33,3 +35,16 @@ def test_lsh_search_agrees_with_the_exact_one_and_never_reports_a_false_pair():
     assert not (lsh.has & ~exact.has).any()
     assert (lsh.has & exact.has).sum() >= 0.99 * exact.has.sum()
     assert (lsh.similarity[lsh.has] >= 0.98).all()
+
+
+def test_normalising_in_place_finds_the_same_and_still_names_a_zero_row():
+    x = _clusters(2)
+    for exact_max in (5_000, 0):
+        plain = near_duplicates(x, exact_max=exact_max)
+        y = x.astype(np.float32).copy()
+        inplace = near_duplicates(y, exact_max=exact_max, overwrite=True)
+        assert (plain.neighbour == inplace.neighbour).all() and (plain.similarity == inplace.similarity).all()
+    y = x.astype(np.float32).copy()
+    y[len(y) - 1] = 0
+    with pytest.raises(BadArgumentError, match=rf"\[{len(y) - 1}\]"):
+        near_duplicates(y, overwrite=True)
