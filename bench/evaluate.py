@@ -11,7 +11,7 @@ value the annotation's in 70% of the frames, a random option otherwise.
 Every row carries a nuScenes-like ``meta`` (40 frames a scene, 2 Hz timestamps), so flicker has
 frames in order; strategies are bench.store's (64 distinct texts per 100k rows: a collapsed store), or
 with ``--distinct-texts`` one of its own per frame (:func:`distinct_strategies`: the paper's opening,
-then templated sentences with varied road, object, distance, manoeuvre, speed and caution, 30-48
+then templated sentences with varied road, object, distance, manoeuvre, speed and caution, 30-50
 words after the opening), which is what a VLM writes and what the quality sections' text work
 (the lexicon once per distinct text, near-duplicates over every distinct embedding) pays for.
 
@@ -55,7 +55,7 @@ CATS = ("direction", "speed", "emergency")  # nuScenes: no lane reference
 
 
 #: ``--distinct-texts``: the parts of a templated strategy, one choice of each per frame (mixed radix of a
-#: scrambled frame index, so no two frames of a store under 27.6M frames share a text): 30-42 words.
+#: scrambled frame index, so no two frames of a store under 27.6M frames share a text): 30-50 words after the opening.
 _PARTS: tuple[tuple[str, ...], ...] = (
     ("The road ahead is", "The street in front is", "The two-lane road is", "The urban road here is",
      "The multi-lane avenue is", "The narrow street is"),
@@ -151,7 +151,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="50,000 frames instead of 1,000,000")
     ap.add_argument("--frames", type=int, help="frames in the store")
     ap.add_argument("--distinct-texts", action="store_true",
-                    help="a strategy of its own for every frame (templated, 30-48 words: what a VLM writes), "
+                    help="a strategy of its own for every frame (templated, 30-50 words: what a VLM writes), "
                          "instead of bench.store's 64 per 100k rows")
     args = ap.parse_args()
     frames = args.frames or (50_000 if args.quick else 1_000_000)

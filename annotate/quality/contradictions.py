@@ -24,9 +24,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import duckdb
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from annotate.quality.lexicon import read_commands_many
+from annotate.quality.lexicon import CommandReader, Reading
 from annotate.quality.rows import QualityRows, storage_order
 from schemas import CATEGORIES
 
@@ -67,18 +70,70 @@ _FRAMES_SCHEMA = pa.schema([("key", pa.string()), ("category", pa.string()), ("c
                             ("rule", pa.int32())])
 
 
+#: Strategies split into sentences in DuckDB: printable ASCII only (there DuckDB's lower-casing, regexes and
+#: splits are Python's: spaces the only whitespace, no case folding beyond A-Z); the others are read in Python.
+_PLAIN = "regexp_full_match(t, '[ -~]*')"
+#: :func:`annotate.quality.lexicon.body` and the sentence split of :func:`~annotate.quality.lexicon.clauses`.
+_BODY = "lower(regexp_replace(t, '^ *when driving in the current scenario\\b[^:]*:', '', 'i'))"
+_SENTENCES = (f"string_split_regex(trim(CASE WHEN contains(t, '  ') THEN regexp_replace({_BODY}, ' +', ' ', 'g') "
+              f"ELSE {_BODY} END), '[.;!?]+(?: |$)')")  # the regex only where two spaces meet: 5x faster
+
+
+def text_readings(con: duckdb.DuckDBPyConnection, texts: str) -> tuple[pa.Table, list[Reading]]:
+    """Each strategy of the table ``texts`` (``text_id``, ``t``) read by the lexicon: (``text_id``, ``rd``)
+    with ``rd`` an index into the readings returned, which are what
+    :func:`~annotate.quality.lexicon.read_commands` gives each text (tests/annotate/test_quality_lexicon_fast.py).
+
+    DuckDB splits the texts into sentences; Python reads each distinct sentence once
+    (:class:`~annotate.quality.lexicon.CommandReader`) and folds each distinct sequence of sentence
+    readings once, so no Python runs per text."""
+    reader = CommandReader()
+    name = f"_realad_sentences_{id(reader)}"
+    con.execute(f"CREATE OR REPLACE TEMP TABLE {name} AS SELECT text_id, unnest(sp) AS sentence, "
+                f"generate_subscripts(sp, 1) AS pos FROM (SELECT text_id, {_SENTENCES} AS sp FROM {texts} "
+                f"WHERE t IS NOT NULL AND {_PLAIN})")
+    try:
+        sentences = con.sql(f"SELECT DISTINCT sentence FROM {name}").to_arrow_table().column(0).to_pylist()
+        events: list[tuple[tuple[int, str], ...]] = [()]  # by id; 0: no cue
+        ids: dict[tuple[tuple[int, str], ...], int] = {(): 0}
+        eid = []
+        for sentence in sentences:
+            ev = reader.sentence(sentence)
+            if ev not in ids:
+                ids[ev] = len(events)
+                events.append(ev)
+            eid.append(ids[ev])
+        con.register(f"{name}_ids", pa.table({"sentence": pa.array(sentences, pa.string()), "eid": pa.array(eid, pa.int32())}))
+        try:  # each text's sequence of sentence readings, then the texts of each distinct sequence
+            seqs = con.sql(f"SELECT seq, list(text_id) AS ids FROM (SELECT s.text_id, "
+                           f"coalesce(list(m.eid ORDER BY s.pos) FILTER (WHERE m.eid > 0), []) AS seq "
+                           f"FROM {name} AS s JOIN {name}_ids AS m USING (sentence) GROUP BY s.text_id) "
+                           "GROUP BY seq").to_arrow_table()
+        finally:
+            con.unregister(f"{name}_ids")
+    finally:
+        con.execute(f"DROP TABLE IF EXISTS {name}")
+    rd = [reader.reading(tuple(e for i in seq for e in events[i])) for seq in seqs.column("seq").to_pylist()]
+    text_ids = pc.list_flatten(seqs.column("ids"))
+    reps = pc.list_value_length(seqs.column("ids")).to_numpy(zero_copy_only=False)
+    plain = pa.table({"text_id": text_ids.cast(pa.int64()),
+                      "rd": pa.array(np.repeat(np.asarray(rd, dtype=np.int32), reps), pa.int32())})
+    rest = con.sql(f"SELECT text_id, t FROM {texts} WHERE t IS NULL OR NOT {_PLAIN}").to_arrow_table()
+    others = pa.table({"text_id": rest.column("text_id").cast(pa.int64()),
+                       "rd": pa.array([reader.text(t) for t in rest.column("t").to_pylist()], pa.int32())})
+    return pa.concat_tables([plain, others]), reader.readings
+
+
 def contradictions(rows: QualityRows, set_id: str, *, frames: bool = True) -> Contradictions:
     """The contradictions of ``set_id`` (see the module docstring); ``frames=False`` lists only the
     examples, not every contradicting frame."""
     st, p = rows.st, {"s": set_id}
     cats = ", ".join(CATEGORIES)
-    texts = st.sql(f"SELECT text_id, t FROM {rows.texts(set_id)}")
     # each distinct text read once; texts whose cues read the same share one reading (``rd``), and the
     # frames are counted per (reading, commands): a contradiction depends on nothing else
-    rd, readings = read_commands_many(texts.column("t").to_pylist())
     con = st.connection()
-    con.register("_realad_text_readings", pa.table({"text_id": texts.column("text_id"),
-                                                    "rd": pa.array(rd, pa.int32())}))
+    by_text, readings = text_readings(con, rows.texts(set_id))
+    con.register("_realad_text_readings", by_text)
     try:
         combos = st.sql(f"SELECT x.rd, {cats}, count(*) AS n FROM {rows.table} AS r "
                         "JOIN _realad_text_readings AS x USING (text_id) "

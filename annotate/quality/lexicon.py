@@ -302,50 +302,64 @@ _CUE_START_RE = re.compile(
 _CACHE_MAX = 1 << 18
 
 
-def read_commands_many(texts: Iterable[str | None]) -> tuple[list[int], list[Reading]]:
-    """:func:`read_commands` of many strategies: per text, an index into the returned distinct readings.
+class CommandReader:
+    """:func:`read_commands` for many strategies, reading each distinct sentence and clause once (a
+    clause with no word a cue can start with is not looked into); strategies whose cues come out the
+    same, in the same order, share one reading (``readings[i]``). Nothing carries over from one
+    sentence to the next, so a strategy's cues are its sentences' cues in order."""
 
-    The same readings as :func:`read_commands` one by one (tests/annotate/test_quality_lexicon_fast.py),
-    faster where texts share sentences or clauses, as a VLM's strategies do: each distinct sentence is
-    split and each distinct clause read once (a clause with no cue word is not looked into at all), and
-    texts whose cues come out the same, in the same order, share one reading."""
-    sentences: dict[str, tuple[tuple[int, str], ...]] = {}
-    clause_events: dict[tuple[str, bool], tuple[tuple[int, str], ...]] = {}
-    by_events: dict[tuple[tuple[int, str], ...], int] = {}
-    readings: list[Reading] = []
-    out: list[int] = []
-    sub, split, cond_match, clause_split, cue_start = (OPENING_RE.sub, _SENTENCE_RE.split, _CONDITION_RE.match,
-                                                       _CLAUSE_RE.split, _CUE_START_RE.search)
-    for text in texts:
+    def __init__(self) -> None:
+        self.readings: list[Reading] = []
+        self._sentences: dict[str, tuple[tuple[int, str], ...]] = {}
+        self._clauses: dict[tuple[str, bool], tuple[tuple[int, str], ...]] = {}
+        self._by_events: dict[tuple[tuple[int, str], ...], int] = {}
+
+    def sentence(self, sentence: str) -> tuple[tuple[int, str], ...]:
+        """The cues of one sentence of a body (:func:`body`, split as :func:`clauses` splits it), in order."""
+        got = self._sentences.get(sentence)
+        if got is None:
+            got = ()
+            s = sentence.strip()
+            if s:
+                conditional = bool(_CONDITION_RE.match(s))
+                for clause in _CLAUSE_RE.split(s):
+                    clause = clause.strip()
+                    if not clause or not _CUE_START_RE.search(clause):
+                        continue
+                    ev = self._clauses.get((clause, conditional))
+                    if ev is None:
+                        if len(self._clauses) >= _CACHE_MAX:
+                            self._clauses.clear()
+                        ev = self._clauses[(clause, conditional)] = _clause_events(clause, conditional)
+                    got += ev
+            if len(self._sentences) >= _CACHE_MAX:
+                self._sentences.clear()
+            self._sentences[sentence] = got
+        return got
+
+    def reading(self, events: tuple[tuple[int, str], ...]) -> int:
+        """The index in :attr:`readings` of the reading these cues (a strategy's, in order) give."""
+        i = self._by_events.get(events)
+        if i is None:
+            i = self._by_events[events] = len(self.readings)
+            self.readings.append(_fold(events))
+        return i
+
+    def text(self, text: str | None) -> int:
+        """The index in :attr:`readings` of ``text``'s reading."""
         events: tuple[tuple[int, str], ...] = ()
         if text:
-            for sentence in split(" ".join(sub("", text, count=1).lower().split())):
-                got = sentences.get(sentence)
-                if got is None:
-                    got = ()
-                    s = sentence.strip()
-                    if s:
-                        conditional = bool(cond_match(s))
-                        for clause in clause_split(s):
-                            clause = clause.strip()
-                            if not clause or not cue_start(clause):
-                                continue
-                            ev = clause_events.get((clause, conditional))
-                            if ev is None:
-                                if len(clause_events) >= _CACHE_MAX:
-                                    clause_events.clear()
-                                ev = clause_events[(clause, conditional)] = _clause_events(clause, conditional)
-                            got += ev
-                    if len(sentences) >= _CACHE_MAX:
-                        sentences.clear()
-                    sentences[sentence] = got
-                events += got
-        i = by_events.get(events)
-        if i is None:
-            i = by_events[events] = len(readings)
-            readings.append(_fold(events))
-        out.append(i)
-    return out, readings
+            for sentence in _SENTENCE_RE.split(" ".join(OPENING_RE.sub("", text, count=1).lower().split())):
+                events += self.sentence(sentence)
+        return self.reading(events)
+
+
+def read_commands_many(texts: Iterable[str | None]) -> tuple[list[int], list[Reading]]:
+    """:func:`read_commands` of many strategies (through a :class:`CommandReader`): per text, an index
+    into the returned distinct readings. The same readings as :func:`read_commands` one by one
+    (tests/annotate/test_quality_lexicon_fast.py)."""
+    reader = CommandReader()
+    return [reader.text(t) for t in texts], reader.readings
 
 
 # -- objects -------------------------------------------------------------------------------------------
@@ -404,4 +418,5 @@ def read_objects(text: str | None) -> set[str]:
 
 
 __all__ = ["COMMAND_CUES", "CONDITIONS", "Cue", "DETECTION_CLASSES", "HEDGES", "NEGATORS", "NEGATION_WINDOW",
-           "MENTIONS", "OBJECT_WORDS", "Reading", "VEHICLE_GROUP", "body", "clauses", "read_commands", "read_commands_many", "read_objects"]
+           "MENTIONS", "OBJECT_WORDS", "Reading", "VEHICLE_GROUP", "body", "clauses", "read_commands", "read_commands_many", "read_objects",
+           "CommandReader"]

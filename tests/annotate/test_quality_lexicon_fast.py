@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import random
 
+import duckdb
+import pyarrow as pa
 from quality_sentences import DEV, HELDOUT
 
 from annotate.quality import lexicon
+from annotate.quality.contradictions import text_readings
 from annotate.quality.lexicon import COMMAND_CUES, body, clauses, read_commands, read_commands_many
 from bench.evaluate import distinct_strategies
 
@@ -60,3 +63,28 @@ def test_caches_are_bounded(monkeypatch):
     texts = generated(60, seed=2)
     index, readings = read_commands_many(texts)
     assert [readings[i] for i in index] == [read_commands(t) for t in texts]
+
+
+def test_bench_distinct_strategies_differ_frame_by_frame():
+    """bench.evaluate --distinct-texts: a text of its own per frame, 30-50 words after the opening."""
+    texts = distinct_strategies(123_456, 20_000).to_pylist()
+    assert len(set(texts)) == len(texts)
+    words = [len(body(t).split()) for t in texts]
+    assert min(words) >= 30 and max(words) <= 50
+
+
+def test_sentences_split_in_duckdb_read_as_the_plain_path():
+    """contradictions' text_readings: DuckDB splits printable-ASCII texts into sentences, Python the others."""
+    odd = ["Turn\tleft.\nSlow down!", "WHEN DRIVING IN THE CURRENT SCENARIO, x: Brake hard.", "  when driving in the "
+           "current scenario : keep the lane;  then  turn right ?", "Turn left. ", "İf you turn left, slow down.",
+           "Keep lane\u00a0and brake.", "Stop.  .  ;Speed up", "when driving in the current scenario2: turn left",
+           "Turn left\u3002Slow down.", "."]
+    texts = LABELLED + generated(seed=3) + distinct_strategies(77, 300).to_pylist() + odd
+    con = duckdb.connect()
+    con.register("texts_in", pa.table({"text_id": list(range(len(texts))), "t": pa.array(texts, pa.string())}))
+    con.execute("CREATE TEMP TABLE texts AS SELECT * FROM texts_in")
+    by_text, readings = text_readings(con, "texts")
+    got = dict(zip(by_text.column("text_id").to_pylist(), by_text.column("rd").to_pylist()))
+    assert sorted(got) == list(range(len(texts)))
+    for i, text in enumerate(texts):
+        assert readings[got[i]] == read_commands(text), text
