@@ -249,29 +249,117 @@ class Reading:
         return allowed is not None and option not in allowed
 
 
+def _clause_events(clause: str, conditional: bool) -> tuple[tuple[int, str], ...]:
+    """The cues of one clause, in reading order: (index into :data:`COMMAND_CUES`, mode). A clause reads the
+    same wherever it stands (nothing carries over from one clause to the next), which is what lets
+    :func:`read_commands_many` read each distinct clause once."""
+    taken: list[tuple[int, int]] = []
+    out: list[tuple[int, str]] = []
+    for i, cue in enumerate(COMMAND_CUES):
+        for m in cue.regex.finditer(clause):
+            if any(a < m.end() and m.start() < b for a, b in taken):
+                continue  # a longer cue already read these words ("brake hard" is not also "brake")
+            taken.append((m.start(), m.end()))
+            out.append((i, _mode(clause, m.start(), conditional)))
+    return tuple(out)
+
+
+def _fold(events: Iterable[tuple[int, str]]) -> Reading:
+    """The reading of a strategy from its clauses' cues, in order."""
+    r = Reading()
+    for i, mode in events:
+        cue = COMMAND_CUES[i]
+        r.cues.append((cue.name, mode))
+        if mode == "asserted":
+            for cat, opts in cue.allows.items():
+                prev = r.allowed.get(cat)
+                both = opts if prev is None else prev & opts
+                if not both:
+                    r.mixed.add(cat)
+                r.allowed[cat] = both or (prev if prev is not None else opts)
+        elif mode == "negated":
+            for cat, opts in cue.denies.items():
+                r.excluded[cat] = r.excluded.get(cat, frozenset()) | opts
+    return r
+
+
 def read_commands(text: str | None) -> Reading:
     """What ``text`` (a strategy) commits the driver to, per category (see the module docstring)."""
-    r = Reading()
-    for clause, conditional in clauses(body(text)):
-        taken: list[tuple[int, int]] = []
-        for cue in COMMAND_CUES:
-            for m in cue.regex.finditer(clause):
-                if any(a < m.end() and m.start() < b for a, b in taken):
-                    continue  # a longer cue already read these words ("brake hard" is not also "brake")
-                taken.append((m.start(), m.end()))
-                mode = _mode(clause, m.start(), conditional)
-                r.cues.append((cue.name, mode))
-                if mode == "asserted":
-                    for cat, opts in cue.allows.items():
-                        prev = r.allowed.get(cat)
-                        both = opts if prev is None else prev & opts
-                        if not both:
-                            r.mixed.add(cat)
-                        r.allowed[cat] = both or (prev if prev is not None else opts)
-                elif mode == "negated":
-                    for cat, opts in cue.denies.items():
-                        r.excluded[cat] = r.excluded.get(cat, frozenset()) | opts
-    return r
+    return _fold(e for clause, conditional in clauses(body(text)) for e in _clause_events(clause, conditional))
+
+
+#: Cue words: a clause none of whose words starts one of these has no cue (every alternative of every
+#: cue pattern starts with one, checked by tests/annotate/test_quality_lexicon_fast.py), so its cues
+#: need not be looked for.
+_CUE_START_RE = re.compile(
+    r"\b(?:turn|steer|bear|veer|head|swing|make|making|take|taking|do|doing|perform|complet|execut|left|right|"
+    r"chang|switch|mov|merg|shift|overtak|pass|lane|go|goes|going|continu|proceed|driv|keep|travel|carry|stay|"
+    r"straight|remain|maintain|hold|follow|emergency|hard|full|slam|brak|apply|applying|stop|come|comes|coming|"
+    r"came|bring|halt|wait|park|pull|slow|decelerat|reduc|lower|ease|eased|accelerat|speed|increas|rais|pick|"
+    r"gain|steady|constant|unchanged|cruis)")
+
+#: Sentences (with the conditional flag their opening gives) kept by :func:`read_commands_many` at most.
+_CACHE_MAX = 1 << 18
+
+
+class CommandReader:
+    """:func:`read_commands` for many strategies, reading each distinct sentence and clause once (a
+    clause with no word a cue can start with is not looked into); strategies whose cues come out the
+    same, in the same order, share one reading (``readings[i]``). Nothing carries over from one
+    sentence to the next, so a strategy's cues are its sentences' cues in order."""
+
+    def __init__(self) -> None:
+        self.readings: list[Reading] = []
+        self._sentences: dict[str, tuple[tuple[int, str], ...]] = {}
+        self._clauses: dict[tuple[str, bool], tuple[tuple[int, str], ...]] = {}
+        self._by_events: dict[tuple[tuple[int, str], ...], int] = {}
+
+    def sentence(self, sentence: str) -> tuple[tuple[int, str], ...]:
+        """The cues of one sentence of a body (:func:`body`, split as :func:`clauses` splits it), in order."""
+        got = self._sentences.get(sentence)
+        if got is None:
+            got = ()
+            s = sentence.strip()
+            if s:
+                conditional = bool(_CONDITION_RE.match(s))
+                for clause in _CLAUSE_RE.split(s):
+                    clause = clause.strip()
+                    if not clause or not _CUE_START_RE.search(clause):
+                        continue
+                    ev = self._clauses.get((clause, conditional))
+                    if ev is None:
+                        if len(self._clauses) >= _CACHE_MAX:
+                            self._clauses.clear()
+                        ev = self._clauses[(clause, conditional)] = _clause_events(clause, conditional)
+                    got += ev
+            if len(self._sentences) >= _CACHE_MAX:
+                self._sentences.clear()
+            self._sentences[sentence] = got
+        return got
+
+    def reading(self, events: tuple[tuple[int, str], ...]) -> int:
+        """The index in :attr:`readings` of the reading these cues (a strategy's, in order) give."""
+        i = self._by_events.get(events)
+        if i is None:
+            i = self._by_events[events] = len(self.readings)
+            self.readings.append(_fold(events))
+        return i
+
+    def text(self, text: str | None) -> int:
+        """The index in :attr:`readings` of ``text``'s reading."""
+        events: tuple[tuple[int, str], ...] = ()
+        if text:
+            for sentence in _SENTENCE_RE.split(" ".join(OPENING_RE.sub("", text, count=1).lower().split())):
+                events += self.sentence(sentence)
+        return self.reading(events)
+
+
+def read_commands_many(texts: Iterable[str | None]) -> tuple[list[int], list[Reading]]:
+    """:func:`read_commands` of many strategies (through a :class:`CommandReader`): per text, an index
+    into the returned distinct readings. The same readings as :func:`read_commands` one by one
+    (tests/annotate/test_quality_lexicon_fast.py)."""
+    reader = CommandReader()
+    return [reader.text(t) for t in texts], reader.readings
 
 
 # -- objects -------------------------------------------------------------------------------------------
@@ -330,4 +418,5 @@ def read_objects(text: str | None) -> set[str]:
 
 
 __all__ = ["COMMAND_CUES", "CONDITIONS", "Cue", "DETECTION_CLASSES", "HEDGES", "NEGATORS", "NEGATION_WINDOW",
-           "MENTIONS", "OBJECT_WORDS", "Reading", "VEHICLE_GROUP", "body", "clauses", "read_commands", "read_objects"]
+           "MENTIONS", "OBJECT_WORDS", "Reading", "VEHICLE_GROUP", "body", "clauses", "read_commands", "read_commands_many", "read_objects",
+           "CommandReader"]

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from store.errors import BadArgumentError
 from store.memory import normalise_rows
 
 THRESHOLD = 0.98
@@ -30,6 +31,7 @@ LSH_TABLES = 24
 BUCKET_CAP = 2048
 _BLOCK = 1024
 _SMALL = 8  # buckets up to this size are verified pair by pair, vectorised
+_BATCH_CELLS = 1 << 22  # scores per batched product of same-size buckets (16 MB)
 
 
 @dataclass
@@ -47,14 +49,26 @@ class NearDuplicates:
 
 
 def near_duplicates(emb: np.ndarray, threshold: float = THRESHOLD, *, exact_max: int = EXACT_MAX,
-                    seed: int = 0) -> NearDuplicates:
-    """For each row of ``emb`` (U, D) its nearest other row at cosine >= ``threshold`` (see the module doc)."""
+                    seed: int = 0, overwrite: bool = False) -> NearDuplicates:
+    """For each row of ``emb`` (U, D) its nearest other row at cosine >= ``threshold`` (see the module doc).
+
+    ``overwrite=True``: ``emb`` (float32) may be normalised in place, block by block, so that a
+    large one is not copied (2M x 384 float32 is 3 GB)."""
     u = len(emb)
     neighbour = np.full(u, -1, dtype=np.int64)
     similarity = np.zeros(u, dtype=np.float32)
     if u < 2:
         return NearDuplicates(neighbour, similarity, "exact")
-    x = normalise_rows(emb, "stored embedding")
+    if overwrite and emb.dtype == np.float32 and emb.flags.writeable and emb.flags.c_contiguous:
+        x = emb
+        try:
+            for start in range(0, u, 1 << 16):
+                x[start:start + (1 << 16)] = normalise_rows(x[start:start + (1 << 16)], "stored embedding")
+        except BadArgumentError:  # say which rows of the whole (the scaled ones are still not zero)
+            normalise_rows(x, "stored embedding")
+            raise
+    else:
+        x = normalise_rows(emb, "stored embedding")
     if u <= exact_max:
         for start in range(0, u, _BLOCK):
             sims = x[start:start + _BLOCK] @ x.T  # one (block, U) slab of scores at a time
@@ -99,7 +113,21 @@ def near_duplicates(emb: np.ndarray, threshold: float = THRESHOLD, *, exact_max:
                 a, b = i[c:c + (1 << 16)], j[c:c + (1 << 16)]
                 sims = np.einsum("ij,ij->i", x[a], x[b])
                 keep(np.concatenate([a, b]), np.concatenate([b, a]), np.concatenate([sims, sims]))
-        for a, b in zip(starts[sizes > _SMALL], ends[sizes > _SMALL]):
+        # larger buckets up to BUCKET_CAP: all pairs, the buckets of one size stacked into one batched product
+        # (a Python step per bucket was 53 s of a 2M-strategy store's 89)
+        mid = (sizes > _SMALL) & (sizes <= BUCKET_CAP)
+        for size in np.unique(sizes[mid]):
+            first = starts[sizes == size]
+            per = max(1, _BATCH_CELLS // (int(size) * int(size)))
+            for c in range(0, len(first), per):
+                members = order[first[c:c + per, None] + np.arange(size)]  # (buckets, size)
+                xs = x[members]
+                sims = xs @ xs.transpose(0, 2, 1)
+                sims[:, np.arange(size), np.arange(size)] = -2.0
+                best = np.argmax(sims, axis=2)
+                got = np.take_along_axis(sims, best[:, :, None], axis=2)[:, :, 0]
+                keep(members.ravel(), np.take_along_axis(members, best, axis=1).ravel(), got.ravel())
+        for a, b in zip(starts[sizes > BUCKET_CAP], ends[sizes > BUCKET_CAP]):
             members = order[a:b]
             pool = members if len(members) <= BUCKET_CAP else rng.choice(members, BUCKET_CAP, replace=False)
             capped += len(members) > BUCKET_CAP
