@@ -7,11 +7,13 @@ annotation set A plus 1,000,000 of them again in set B (other commands), or 100,
 ``--quick``. Every row points at one of 200 real 1600x900 JPEG front-camera frames (generated scenes
 of the demo, shifted and relit so each file differs), so the gallery decodes and embeds real images.
 
-Figures: seconds of ``store_stats`` (what ``realad stats`` computes: the baseline, the aggregate
-pass any report needs), seconds of ``write_report`` with the defaults (200 gallery frames per set,
-the sets compared with ``compare_sets``, 24 disagreements side by side), their ratio, and the size
-of the page. Targets: the page < 10 MB; on the full store the report <= 4x the stats pass (the
-aggregates are one pass more than ``realad stats``, the samples and comparisons a few cheap ones).
+Figures: seconds of ``store_stats`` (what ``realad stats`` computes: the aggregate pass any report
+needs) and of the quality sections as the report computes them (``evaluate`` without a reference,
+counts and examples: the "Text quality" pass), the two baselines; seconds of ``write_report`` with
+the defaults (200 gallery frames per set, the sets compared with ``compare_sets``, 24 disagreements
+side by side), its ratios to the stats pass and to both passes together, and the size of the page.
+Targets: the page < 10 MB; on the full store the report <= 2x the two passes together (the
+samples, comparisons and thumbnails are a few cheap passes more).
 """
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ import numpy as np
 import pyarrow as pa
 from PIL import Image, ImageEnhance
 
+from annotate.evaluate import evaluate
+from annotate.quality import SECTIONS
 from annotate.report import DEFAULT_SAMPLE, write_report
 from bench.store import ENCODER, synthetic_table
 from store import StoreWriter, open_store
@@ -89,19 +93,25 @@ def main() -> None:
             stats = store_stats(st)
             t_stats = time.perf_counter() - t
         with open_store(work / "store") as st:
+            t = time.perf_counter()
+            evaluate(st, None, sections=SECTIONS, required=(), frames=False)
+            t_quality = time.perf_counter() - t
+        with open_store(work / "store") as st:
             result = write_report(st, work / "report.html")
         assert stats["rows"] == rows + rows // 2
         ratio = result.seconds / t_stats
+        both = result.seconds / (t_stats + t_quality)
         mb = result.bytes / 1e6
         print(f"realad stats (baseline, same store): {t_stats:.2f} s")
+        print(f"the quality sections as the report computes them (baseline, same store): {t_quality:.2f} s")
         print(f"realad report, defaults ({DEFAULT_SAMPLE} frames per set, 2 sets compared): {result.seconds:.2f} s "
-              f"= {ratio:.2f}x the stats pass; page {mb:.2f} MB ({result.frames} cards, {result.images} images "
-              f"embedded, {result.missing_images} unavailable)")
+              f"= {ratio:.2f}x the stats pass, {both:.2f}x the two passes; page {mb:.2f} MB ({result.frames} cards, "
+              f"{result.images} images embedded, {result.missing_images} unavailable)")
         print(f"target page < 10 MB: {'ok' if mb < 10 else 'MISSED'}", end="")
         if args.quick:  # thumbnails and page assembly, fixed costs, dominate a small store: no ratio target
             print()
         else:
-            print(f"; report <= 4x the stats pass: {'ok' if ratio <= 4 else 'MISSED'}")
+            print(f"; report <= 2x the two passes: {'ok' if both <= 2 else 'MISSED'}")
 
 
 if __name__ == "__main__":
