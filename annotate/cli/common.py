@@ -81,8 +81,9 @@ def reference_table(reference: str | None, root: str | None, source: str | None,
     problems = info.get("problems") or []
     if problems:  # what the dataset reader skipped; `realad reference` lists every one
         typer.echo(f"note: the reference skipped {len(problems)} record(s) of the dataset, e.g. {problems[0]}", err=True)
-    return table, {**where, **{k: info[k] for k in ("source_options", "rules") if k in info},
-                   "problems": len(problems)}
+    # a file keeps the dataset root it was computed from: grounding reads the boxes there when it is here
+    recorded = {k: info[k] for k in ("root", "source_options", "rules") if k in info}
+    return table, {**recorded, **where, "problems": len(problems)}
 
 
 # -- stores, tables, output -----------------------------------------------------------------------

@@ -176,3 +176,21 @@ def test_section_flicker_asked_for_on_frames_without_a_time_is_one_error_line(tm
     out = _realad("eval", tmp_path / "s")  # part of "all": skipped, saying why
     assert out.exit_code == 0, out.output
     assert "flicker: not computed (no frame has a scene and a time" in out.output
+
+
+def test_a_reference_file_grounds_against_the_dataset_root_it_records(planted, tmp_path):
+    root, store, _ = planted
+    ref = tmp_path / "reference.parquet"
+    made = _realad("reference", root, "--source", "nuscenes", "--version", "v1.0-mini", "--out", ref)
+    assert made.exit_code == 0, made.output
+    out = _realad("eval", store, "--reference", ref, "--section", "grounding")
+    assert out.exit_code == 0, out.output
+    assert "grounding against the 3D boxes" in out.output and "hallucinated" in out.output
+    moved = tmp_path / "elsewhere"
+    root.rename(moved)  # the recorded root is gone from this machine: skipped, saying where it looked
+    try:
+        out = _realad("eval", store, "--reference", ref)
+        assert out.exit_code == 0, out.output
+        assert f"grounding: not computed (the dataset root {root} is not a folder on this machine" in out.output
+    finally:
+        moved.rename(root)
