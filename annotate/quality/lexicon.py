@@ -29,9 +29,9 @@ How a strategy is read (:func:`read_strategy`):
    words before it, and ignored when it describes another road user (:data:`THIRD_PARTY`: "the car
    ahead is turning left" is not the ego's turn).
 
-The lexicon was written against the hand-labelled sentences of
-``tests/annotate/test_quality_lexicon.py`` (its precision and recall there are in
-``docs/quality.md``); it reads English only and knows nothing of the image. What it cannot read it
+The lexicon was written against the hand-labelled dev sentences of
+``tests/fixtures/quality_sentences.py`` and checked on its held-out ones
+(``tests/annotate/test_quality_lexicon.py``; both figures are in ``docs/quality.md``); it reads English only and knows nothing of the image. What it cannot read it
 leaves unread: a category with no cue is never a contradiction.
 """
 from __future__ import annotations
