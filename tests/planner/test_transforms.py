@@ -255,24 +255,44 @@ def _check_batches(batches: list) -> None:
     assert {int(p) for b in batches for p in b["pid"]} - {os.getpid()}, "items came from worker processes"
 
 
-@pytest.mark.parametrize("context", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])  # spawn: fresh interpreters import torch
-def test_dataloader_workers(store_path, context):
-    """In DataLoader workers: each worker opens the store itself (the timeout turns a hang, the sign of a
-    DuckDB connection carried across fork, into a failure)."""
-    ds = VADLikeDataset([LoadRealADAnnotations(store_path, key="nuscenes", where="strategy_valid OR true")])
-    loader = DataLoader(ds, batch_size=4, num_workers=2, multiprocessing_context=context, timeout=120)
+def dataloader_case(store_path: str, case: str) -> None:
+    """One DataLoader of two workers over the store, as a training script runs it: ``fresh`` (each worker
+    opens the store itself; fork or spawn), or ``after_parent_use`` (the parent looked frames up, its store
+    open and a where-selection made through DuckDB, before the workers were forked: the children use the
+    inherited arrays and open their own connection where they need one). The timeout turns a hang, the
+    sign of a DuckDB connection carried across fork, into a failure."""
+    if case == "after_parent_use":
+        t = LoadRealADAnnotations(store_path, key="nuscenes", where="command_valid OR NOT command_valid")
+        for i in range(len(TOKENS)):
+            t(vad_results(i))
+        assert t._store is not None
+        loader = DataLoader(VADLikeDataset([t]), batch_size=3, num_workers=2, multiprocessing_context="fork",
+                            timeout=120)
+    else:
+        context = case.removeprefix("fresh-")
+        ds = VADLikeDataset([LoadRealADAnnotations(store_path, key="nuscenes", where="strategy_valid OR true")])
+        loader = DataLoader(ds, batch_size=4, num_workers=2, multiprocessing_context=context, timeout=120)
     _check_batches(list(loader))
 
 
-def test_fork_after_parent_use(store_path):
-    """The parent looked frames up (its store open, a where-selection made through DuckDB) before the workers
-    were forked: the children use the inherited arrays and open their own connection where they need one."""
-    t = LoadRealADAnnotations(store_path, key="nuscenes", where="command_valid OR NOT command_valid")
-    for i in range(len(TOKENS)):
-        t(vad_results(i))
-    assert t._store is not None
-    loader = DataLoader(VADLikeDataset([t]), batch_size=3, num_workers=2, multiprocessing_context="fork", timeout=120)
-    _check_batches(list(loader))
+_DATALOADER_CHILD = textwrap.dedent("""
+    import sys
+    sys.path[:0] = [{planner!r}, {fixtures!r}]
+    from test_transforms import dataloader_case
+    dataloader_case(sys.argv[1], sys.argv[2])
+    print("ok")
+""").format(planner=str(REPO / "tests" / "planner"), fixtures=str(REPO / "tests" / "fixtures"))
+
+
+# each in a fresh interpreter, as a training script is: the suite's own process holds what other tests
+# left running (Ray's gRPC threads after ray.shutdown, servers' threads), which a fork inherits and which
+# once crashed a forked worker (SIGSEGV) in a whole-suite run while the same test passed alone
+@pytest.mark.parametrize("case", ["fresh-fork", pytest.param("fresh-spawn", marks=pytest.mark.slow),
+                                  "after_parent_use"])  # spawn: fresh interpreters import torch
+def test_dataloader_workers(store_path, case):
+    proc = subprocess.run([sys.executable, "-c", _DATALOADER_CHILD, str(store_path), case], capture_output=True,
+                          text=True, timeout=300, cwd=REPO, env=dict(os.environ, HF_HUB_OFFLINE="1"))
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-3000:]
 
 
 # -- registries and a real mmcv 2.x Compose ------------------------------------------------------------
