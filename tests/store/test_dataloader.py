@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import os
 import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,10 +80,10 @@ def test_default_collate_stacks(store_path):
     assert batch["key"] == KEYS[:6] and len(batch["strategy_text"]) == 6
 
 
-@pytest.mark.parametrize("context", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])  # spawn: fresh interpreters import torch
-def test_dataloader_workers(store_path, context):
-    # The parent holds a live DuckDB connection on the same store when the workers start: a dataset
-    # that carried one across fork would hang (DuckDB connections are not fork-safe); the loader's timeout turns a hang into a failure.
+def dataloader_case(store_path: str, context: str) -> None:
+    """A DataLoader of two workers over the store while the parent holds a live DuckDB connection on
+    it: a dataset that carried one across fork would hang (DuckDB connections are not fork-safe); the
+    loader's timeout turns a hang into a failure."""
     parent = open_store(store_path)
     assert parent.sql("SELECT count(*) AS n FROM annotations").column("n")[0].as_py() == len(KEYS)
     keys = KEYS[5:] + ["not-annotated"]
@@ -97,6 +101,25 @@ def test_dataloader_workers(store_path, context):
             seen.append(key)
     assert seen == keys
     parent.close()
+
+
+_DATALOADER_CHILD = textwrap.dedent("""
+    import sys
+    sys.path[:0] = [{here!r}, {fixtures!r}]
+    from test_dataloader import dataloader_case
+    dataloader_case(sys.argv[1], sys.argv[2])
+    print("ok")
+""").format(here=str(Path(__file__).resolve().parent), fixtures=str(Path(__file__).resolve().parents[1] / "fixtures"))
+
+
+# in a fresh interpreter, as a training script is: the suite's own process holds what other tests left
+# running (Ray's gRPC threads after ray.shutdown, servers' threads), which a fork inherits (a forked
+# planner worker once died of SIGSEGV in a whole-suite run while its test passed alone)
+@pytest.mark.parametrize("context", ["fork", pytest.param("spawn", marks=pytest.mark.slow)])  # spawn: fresh interpreters import torch
+def test_dataloader_workers(store_path, context):
+    proc = subprocess.run([sys.executable, "-c", _DATALOADER_CHILD, str(store_path), context], capture_output=True,
+                          text=True, timeout=300, env=dict(os.environ, HF_HUB_OFFLINE="1"))
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-3000:]
 
 
 def test_missing_error_names_keys(store_path):
