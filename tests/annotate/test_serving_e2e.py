@@ -134,8 +134,8 @@ def test_429_timeouts_truncated_json_empty_content_and_resets_are_retried_a_400_
     errored = [r for r in every if r["error"]]
     # a 400 is not retried: the frame records the status and the server's message, the run goes on
     assert len(errored) == 1 and "400" in errored[0]["error"] and "Image could not be decoded" in errored[0]["error"]
-    bad_body = proxy.bodies[19]
-    assert sum(b == bad_body for b in proxy.bodies) == 1
+    bad_body = proxy.bodies[19]  # request 20 may itself be a retry of an earlier fault: only what follows counts
+    assert not any(b == bad_body for b in proxy.bodies[20:]), "the 400 was retried"
     assert s["processed"] == len(keys) and s["data_errors"] == 1
     assert all(r["strategy_valid"] and r["command_valid"] for r in every if not r["error"])
 
