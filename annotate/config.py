@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import ClassVar
 
 import prompts as prompt_registry
 from annotate.backends import BackendError, options_class
+from annotate.backends.openai import redact_url
 from annotate.images import DEFAULT_MAX_IMAGE_PIXELS
 from schemas import IMAGE_POLICIES
 from schemas.errors import RealadError
@@ -37,17 +37,11 @@ class BackendStopped(AnnotateError):
     """The backend became unavailable mid-run (every server down): finished frames were committed."""
 
 
-def redact_address(address: str) -> str:
-    """A Ray address (``HOST:PORT``, ``ray://HOST:PORT``, ...) with its user info, if any, shown as ``***@``."""
-    m = re.match(r"^((?:[A-Za-z][A-Za-z0-9+.-]*://)?)([^/?#]*@)", address)
-    return address if m is None else m.group(1) + "***@" + address[m.end():]
-
-
 def check_ray_address(address: str | None, flag: str = "--ray-address") -> None:
     """A one-line AnnotateError, the address redacted, when ``address`` carries a user name or password:
     Ray does not read one from the address, and the run record would keep it."""
-    if address and redact_address(address) != address:
-        raise AnnotateError(f"{flag} {redact_address(address)}: a user name or password in a Ray address is not "
+    if address and redact_url(address) != address:
+        raise AnnotateError(f"{flag} {redact_url(address)}: a user name or password in a Ray address is not "
                             "used by Ray and would be kept in the run record; give HOST:PORT or ray://HOST:PORT")
 
 
@@ -258,4 +252,4 @@ def check_part(part) -> tuple[int, int]:
 
 
 __all__ = ["COMMAND_MODES", "EXECUTORS", "AnnotateConfig", "AnnotateError", "BackendStopped", "RayOptions",
-           "check_part", "check_ray_address", "parse_part", "part_of", "redact_address"]
+           "check_part", "check_ray_address", "parse_part", "part_of"]

@@ -161,8 +161,9 @@ class MalformedAnswer(ValueError):
 
 
 def redact_url(url: str) -> str:
-    """``url`` with its user info (``user:password@``), if any, shown as ``***@``."""
-    m = re.match(r"^([A-Za-z][A-Za-z0-9+.-]*://)([^/?#]*@)", url)
+    """``url`` (a server URL, or a ``HOST:PORT`` / ``ray://HOST:PORT`` address) with its user info
+    (``user:password@``), if any, shown as ``***@``."""
+    m = re.match(r"^((?:[A-Za-z][A-Za-z0-9+.-]*://)?)([^/?#]*@)", url)
     return url if m is None else m.group(1) + "***@" + url[m.end():]
 
 

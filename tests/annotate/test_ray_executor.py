@@ -316,8 +316,8 @@ def test_a_password_in_a_ray_address_is_refused_and_never_shown(demo_nuscenes, t
     assert not (tmp_path / "store" / "runs").exists()
 
 
-def test_redact_address_hides_user_info_of_every_address_form():
-    from annotate.config import redact_address
+def test_redact_url_hides_user_info_of_every_ray_address_form():
+    from annotate.backends.openai import redact_url as redact_address
 
     assert redact_address("ray://u:p@h:10001") == "ray://***@h:10001"
     assert redact_address("u:p@10.0.0.1:6379") == "***@10.0.0.1:6379"
